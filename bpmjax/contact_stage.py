@@ -72,7 +72,7 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
         old = cstate.neighbours
         nl = neighbours.update(nspec, old, x, topo.radius)
         history = jax.lax.cond(
-            nl.rebuilds != old.rebuilds,
+            neighbours.shared_decision(nspec, nl.rebuilds != old.rebuilds),
             lambda h: hertz.remap_history(old.pairs, h, nl.pairs, n),
             lambda h: h,
             cstate.history,

@@ -11,6 +11,7 @@ import sys
 
 DEFAULT_CONFIG = os.path.join(os.path.dirname(__file__), "data", "default.toml")
 DEFAULT_ROCK = "lac_du_bonnet"
+DEFAULT_SWEEP = os.path.join(os.path.dirname(__file__), "data", "sweep.toml")
 
 
 def _cmd_fit(args) -> int:
@@ -58,6 +59,34 @@ def _cmd_fit(args) -> int:
     return 0
 
 
+def _cmd_sweep(args) -> int:
+    import jax
+    import numpy as np
+
+    from bpmjax.ucs import load_config
+
+    from .sweep import read_sweep_file, run_sweep_file
+
+    sf = read_sweep_file(args.config)
+    cfg = load_config(sf.options["config"] or DEFAULT_CONFIG)
+    jax.config.update("jax_enable_x64", cfg["simulation"]["precision"] == "float64")
+    res = run_sweep_file(args.config, args.out, overwrite=args.overwrite, progress=not args.quiet)
+    ok = res.status == 0
+    print(f"{'metric':<22} {'min':>10} {'median':>10} {'max':>10}   (sound members)")
+    for k, unit in (("ucs_mpa", "MPa"), ("young_gpa", "GPa"), ("poisson", "-"), ("peak_strain", "-")):
+        v = res.metrics[k][ok]
+        if v.size:
+            print(f"{k + ' (' + unit + ')':<22} {np.nanmin(v):>10.4g} {np.nanmedian(v):>10.4g} {np.nanmax(v):>10.4g}")
+    for i in np.nonzero(res.status > 0)[0]:
+        print(f"member {i} failed: {res.messages[i]}  (" + ", ".join(f"{k} = {v[i]:g}" for k, v in res.parameters.items()) + ")")
+    n = len(ok)
+    rate = n / res.seconds if res.seconds > 0 else float("nan")
+    print(f"{n} members, {int(ok.sum())} sound, {n - int(ok.sum())} failed; {res.seconds:.0f} s this session "
+          f"({rate:.3g} members/s, batches of {res.batch_size})")
+    print(f"wrote {args.out}/sweep.h5 and {args.out}/sweep.png")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bpmjax-calibrate", description="Calibrate bpmjax beam parameters to lab UCS data by gradients.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -86,6 +115,24 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--resume", action="store_true", help="continue an interrupted fit from DIR/fit_state.npz")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=_cmd_fit)
+    w = sub.add_parser(
+        "sweep",
+        help="run the UCS test over a design of parameter sets (batched with vmap, sharded over devices)",
+        description=(
+            "Run the UCS test for every member of a parameter design (grid, Latin hypercube or Sobol; linear or log "
+            "ranges) as one batched program, in chunks that fit memory, sharded over all visible devices. The sweep "
+            "file has [sweep] (design, members, seed, batch_size, gradients, strain_end, n_points, config, specimen) "
+            "and one [parameters.NAME] table per swept parameter (low, high in SI units, scale, levels). Writes "
+            "DIR/sweep.h5 (parameters, curves on a common strain grid, metrics, per-member status, optional "
+            "gradients, the sweep file as an attribute) and DIR/sweep.png. Rerunning the same command resumes an "
+            "interrupted sweep: finished members are kept, never rerun. Example file: calibrate/data/sweep.toml."
+        ),
+    )
+    w.add_argument("--config", default=DEFAULT_SWEEP, help="sweep file (TOML; default: the shipped calibrate/data/sweep.toml)")
+    w.add_argument("--out", required=True, help="output directory (an existing sweep.h5 of the same sweep is resumed)")
+    w.add_argument("--overwrite", action="store_true", help="discard an existing sweep.h5 of another sweep file")
+    w.add_argument("--quiet", action="store_true", help="no progress bar")
+    w.set_defaults(func=_cmd_sweep)
     r = sub.add_parser("rocks", help="list the shipped rocks and their figures")
     r.set_defaults(func=_cmd_rocks)
     return parser
@@ -113,7 +160,8 @@ def main(argv=None) -> int:
         print(f"bpmjax-calibrate: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("bpmjax-calibrate: interrupted; continue with --resume", file=sys.stderr)
+        hint = "rerun the same command" if getattr(args, "command", "") == "sweep" else "continue with --resume"
+        print(f"bpmjax-calibrate: interrupted; {hint}", file=sys.stderr)
         return 130
 
 

@@ -66,6 +66,7 @@ class UCSProblem:
         self.ref_modulus = float(p.beam_youngs_modulus[0])
         self.ref_dt = float(p.dt)
         self.ref_speed = np.asarray(p.walls.velocity)
+        self.ref_speed_top = float(-self.ref_speed[1, 2])  # m/s, the moving (top) platen
         self.ref_viscous = float(p.damping_viscous)
         self.ref_contact = float(p.contact.youngs_modulus)
         self.ratio_contact = self.ref_contact / self.ref_modulus
@@ -74,11 +75,19 @@ class UCSProblem:
     def n_steps(self) -> int:
         return self.n_points * self.curve_every
 
-    def strain_grid(self) -> np.ndarray:
-        """Axial strain at the middle of each curve point's chunk (independent of the parameters)."""
+    def strain_grid(self, values: dict | None = None, xp=np):
+        """Axial strain at the middle of each curve point's chunk.
+
+        Independent of the fitted parameters (the similarity keeps dt x speed); a sweep's
+        ``time_step_factor`` and ``platen_speed`` (``values``) stretch it.
+        """
         s = self.setup
         steps = (np.arange(self.n_points) + 0.5) * self.curve_every + 0.5
-        return steps * self.ref_dt * float(-self.ref_speed[1, 2]) / s.height
+        grid = steps * self.ref_dt * self.ref_speed_top / s.height
+        if not values:
+            return grid
+        stretch = values.get("time_step_factor", 1.0) * values.get("platen_speed", self.ref_speed_top) / self.ref_speed_top
+        return xp.asarray(grid) * stretch
 
     def params_from(self, values: dict):
         """Parameters for physical ``values`` {name: scalar (traced)}, with the similarity rescaling."""
@@ -90,8 +99,10 @@ class UCSProblem:
         root = jnp.sqrt(lam)
         rep["beam_youngs_modulus"] = p.beam_youngs_modulus * 0 + E
         rep["contact"] = p.contact._replace(youngs_modulus=jnp.asarray(E * self.ratio_contact, dtype))
-        rep["dt"] = jnp.asarray(self.ref_dt / root, dtype)
-        rep["walls"] = p.walls._replace(velocity=jnp.asarray(self.ref_speed, dtype) * root)
+        # sweep-only factors: time step (x time_step_factor) and platen speed (m/s)
+        rep["dt"] = jnp.asarray(self.ref_dt / root * values.get("time_step_factor", 1.0), dtype)
+        speed = values.get("platen_speed", self.ref_speed_top) / self.ref_speed_top
+        rep["walls"] = p.walls._replace(velocity=jnp.asarray(self.ref_speed, dtype) * (root * speed))
         rep["damping_viscous"] = jnp.asarray(self.ref_viscous * root, dtype)
         field = {"strain_threshold": "strain_threshold", "angle_threshold": "angle_threshold",
                  "diameter_ratio": "diameter_ratio", "weibull_modulus": "weibull_modulus"}

@@ -74,6 +74,12 @@ class NeighbourSpec:
     ``>= 2*max(r) + skin``.  origin: lab position (m) of the corner of cell (0,0,0).
     grid: folded grid dimensions (each >= 3).  cell_capacity: particles per cell.
     skin: extra reach beyond contact (m).
+    batch_axis: name of a ``vmap`` axis over which the rebuild decision is shared
+    (None: per list).  Under ``vmap`` a per-member decision turns ``lax.cond`` into a
+    select that runs the rebuild branch at every step for every member; sharing it
+    (any member needs a rebuild -> all rebuild, which is exact: a list may always be
+    rebuilt early) keeps the ``cond``.  The vmap must then be called with
+    ``axis_name=batch_axis`` (``calibrate.sweep`` does).
     """
 
     n_particles: int
@@ -83,6 +89,7 @@ class NeighbourSpec:
     grid: tuple[int, int, int]
     cell_capacity: int
     skin: float
+    batch_axis: str | None = None
 
     def __post_init__(self):
         if min(self.grid) < 3 or len(self.grid) != 3:
@@ -292,7 +299,14 @@ def needs_rebuild(spec: NeighbourSpec, nl: NeighbourList, positions) -> jax.Arra
     """() bool: some particle moved more than skin/2 since the last build."""
     d = positions - nl.reference_positions
     half_skin = jnp.asarray(0.5 * spec.skin, positions.dtype)
-    return jnp.max(jnp.sum(d * d, axis=-1)) > half_skin * half_skin
+    return shared_decision(spec, jnp.max(jnp.sum(d * d, axis=-1)) > half_skin * half_skin)
+
+
+def shared_decision(spec: NeighbourSpec, flag) -> jax.Array:
+    """``flag`` or'ed over the batch axis of ``spec`` (unchanged without one)."""
+    if spec.batch_axis is None:
+        return flag
+    return jax.lax.pmax(flag.astype(jnp.int32), spec.batch_axis) > 0
 
 
 def update(spec: NeighbourSpec, nl: NeighbourList, positions, radii) -> NeighbourList:
