@@ -29,10 +29,11 @@ def machine_info() -> dict:
     }
 
 
-def write_json(name: str, payload: dict) -> str:
+def write_json(name: str, payload: dict, out_dir: str | None = None) -> str:
+    """``payload`` as ``<out_dir>/<name>.json`` (default ``benchmarks/results``); returns the path."""
     import json
 
-    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+    here = out_dir or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
     os.makedirs(here, exist_ok=True)
     path = os.path.join(here, f"{name}.json")
     with open(path, "w") as fh:

@@ -2,6 +2,7 @@
 
     python benchmarks/bench_calibrate.py            # Lac du Bonnet E and UCS on the 242-sphere test specimen
     python benchmarks/bench_calibrate.py --default  # on the CLI's default specimen (412 spheres; slower)
+    python benchmarks/bench_calibrate.py --tiny     # smoke run: 83 spheres, 1 gradient iteration, Nelder-Mead budget 2
 
 Both methods start from the same parameters (the config's beam modulus and thresholds) and
 stop when E and UCS of a hard-breakage run are within the targets' tolerances (3 %):
@@ -35,7 +36,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--default", action="store_true", help="the CLI's default specimen (412 spheres) instead of 242")
     ap.add_argument("--budget", type=int, default=40, help="hard runs at most for Nelder-Mead (default 40)")
+    ap.add_argument("--tiny", action="store_true", help="smoke run: 83-sphere specimen, 1 iteration, budget 2")
+    ap.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
     args = ap.parse_args(argv)
+    if args.tiny:
+        args.budget = min(args.budget, 2)
 
     import numpy as np
     from scipy.optimize import minimize
@@ -49,7 +54,10 @@ def main(argv=None) -> int:
     rock = rock_targets("lac_du_bonnet")
     targets = SummaryTargets(young_gpa=rock.young_gpa, ucs_mpa=rock.ucs_mpa)
     cfg = load_config(DEFAULT_CONFIG)  # the CLI's default problem; only the specimen differs
-    if args.default:
+    if args.tiny:
+        specimen = pack("cylinder", diameter=0.008, height=0.016, r_min=0.9e-3, r_max=1.2e-3, seed=0,
+                        gap_tolerance=0.2, refill=False)
+    elif args.default:
         specimen = load_specimen(cfg, None)
     else:
         specimen = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3,
@@ -58,7 +66,7 @@ def main(argv=None) -> int:
     tol = 0.03
 
     # --- bpmjax
-    f = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit, iterations=8), log=print)
+    f = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit, iterations=1 if args.tiny else 8), log=print)
     t0 = time.perf_counter()
     import tempfile
 
@@ -107,12 +115,12 @@ def main(argv=None) -> int:
     theirs = {"simulations": len(runs), "wall_seconds": time.perf_counter() - t0, "converged": reached,
               "young_error": best["young_error"], "ucs_error": best["ucs_error"]}
     print("Nelder-Mead:", theirs)
-    path = write_json("calibrate", {
+    path = write_json("calibrate_tiny" if args.tiny else "calibrate", {
         "what": "simulations and wall time to bring E and UCS of a hard UCS run within 3 % of Lac du Bonnet",
         "specimen_spheres": specimen.n_spheres, "targets": {"young_gpa": targets.young_gpa, "ucs_mpa": targets.ucs_mpa},
         "tolerance": tol, "bpmjax": ours, "nelder_mead": theirs, "nelder_mead_budget": args.budget,
         "machine": machine_info(),
-    })
+    }, args.out)
     print(f"{'method':<12} {'sims':>5} {'wall s':>8} {'E err %':>8} {'UCS err %':>9} converged")
     for name, r in (("bpmjax", ours), ("Nelder-Mead", theirs)):
         print(f"{name:<12} {r['simulations']:>5} {r['wall_seconds']:>8.0f} {100 * r['young_error']:>8.2f} "

@@ -197,11 +197,13 @@ def main():
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--speed", type=float, default=1.0, help="m/s, closing speed of the top/bottom faces")
     parser.add_argument("--out", type=Path, default=None,
-                        help="JSON path (default benchmarks/results/contact_stage[_tiny].json)")
+                        help="output directory, or a .json path (default benchmarks/results/contact_stage[_tiny].json)")
     args = parser.parse_args()
     n, steps, repeats = (7, 20, 2) if args.tiny else (args.n, args.steps, args.repeats)
-    out = args.out or (Path(__file__).parent / "results"
-                       / ("contact_stage_tiny.json" if args.tiny else "contact_stage.json"))
+    name = "contact_stage_tiny.json" if args.tiny else "contact_stage.json"
+    out = args.out or (Path(__file__).parent / "results" / name)
+    if out.suffix != ".json":  # a directory
+        out = out / name
 
     load_start = os.getloadavg()[0]  # other jobs on the machine skew the numbers
     x, r, pairs = block(n)

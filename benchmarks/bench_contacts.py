@@ -163,11 +163,13 @@ def main():
     parser.add_argument("--n", type=int, default=10_000, help="particles (default 10000)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--out", type=Path, default=None,
-                        help="JSON path (default benchmarks/results/contacts_kernels[_tiny].json)")
+                        help="output directory, or a .json path (default benchmarks/results/contacts_kernels[_tiny].json)")
     args = parser.parse_args()
     n, repeats, inner = (500, 2, 2) if args.tiny else (args.n, args.repeats, 5)
-    out = args.out or (Path(__file__).parent / "results"
-                       / ("contacts_kernels_tiny.json" if args.tiny else "contacts_kernels.json"))
+    name = "contacts_kernels_tiny.json" if args.tiny else "contacts_kernels.json"
+    out = args.out or (Path(__file__).parent / "results" / name)
+    if out.suffix != ".json":  # a directory
+        out = out / name
 
     load_start = os.getloadavg()[0]  # other jobs on the machine skew the numbers
     positions, radii = dense_packing(n)

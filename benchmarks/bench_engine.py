@@ -79,6 +79,7 @@ def main(argv=None):
     ap.add_argument("--side", type=int, default=22, help="block side in particles (22^3 = 10,648)")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out", default=None, help="output directory (default benchmarks/results; --tiny writes engine_tiny.json)")
     args = ap.parse_args(argv)
     import jax
 
@@ -92,8 +93,9 @@ def main(argv=None):
             f"{r['us_per_particle_step_median']:>14.3f} [{r['us_per_particle_step_min']:.3f}-{r['us_per_particle_step_max']:.3f}]"
             f"{'':>10} {r['compile_seconds']:>9.2f}"
         )
-    if not args.tiny:
-        print("written:", write_json("engine", {"machine": machine_info(), "rows": rows}))
+    if not args.tiny or args.out:
+        name = "engine_tiny" if args.tiny else "engine"
+        print("written:", write_json(name, {"machine": machine_info(), "rows": rows}, args.out))
     return rows
 
 

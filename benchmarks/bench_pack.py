@@ -49,6 +49,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tiny", action="store_true", help="small sizes (smoke run)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
     args = parser.parse_args(argv)
     rows = [run_case(*case, seed=args.seed) for case in CASES["tiny" if args.tiny else "full"]]
     header = (f"{'case':36s} {'spheres':>8s} {'phi front':>9s} {'phi refill':>10s} "
@@ -59,7 +60,7 @@ def main(argv=None) -> int:
               f"{row['volume_fraction_refill']:10.4f} {row['coordination']:6.2f} "
               f"{row['seconds']:8.1f}")
     info = dict(machine_info(), scipy=scipy.__version__)
-    out = write_json("pack-tiny" if args.tiny else "pack", dict(machine=info, cases=rows))
+    out = write_json("pack-tiny" if args.tiny else "pack", dict(machine=info, cases=rows), args.out)
     print(f"written {out}")
     return 0
 

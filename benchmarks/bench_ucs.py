@@ -4,7 +4,7 @@
     python benchmarks/bench_ucs.py --paper        # + the seed paper's 50 x 100 mm specimen (~21k spheres):
                                                   #   built, a fixed chunk of steps timed, full run EXTRAPOLATED
     python benchmarks/bench_ucs.py --paper-full   # + the paper specimen run for real (hours)
-    python benchmarks/bench_ucs.py --tiny         # smoke run (< 1 min), writes nothing
+    python benchmarks/bench_ucs.py --tiny         # smoke run (< 1 min), writes ucs_tiny.json only with --out
     python benchmarks/bench_ucs.py --rebase       # errors and plot again from the saved JSON
 
 Cases (all float32, one process, run one after the other):
@@ -325,7 +325,9 @@ def plot(rows: list[dict], path: str):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--tiny", action="store_true", help="smoke run: a small packed specimen, one short case, writes nothing")
+    ap.add_argument("--tiny", action="store_true",
+                    help="smoke run: a small packed specimen, one short case (writes ucs_tiny.json only with --out)")
+    ap.add_argument("--out", default=None, help="output directory for ucs.json / ucs.png (default benchmarks/results)")
     ap.add_argument("--paper", action="store_true", help="also build the paper-size specimen, time a chunk, extrapolate")
     ap.add_argument("--paper-full", action="store_true", help="also run the paper-size specimen for real (hours)")
     ap.add_argument("--paper-steps", type=int, default=2000, help="steps per timed repeat of the paper-size chunk")
@@ -351,6 +353,8 @@ def main(argv=None):
     if args.tiny:
         row = run_case("tiny", "tiny packed specimen, 0.4 m/s", TINY)
         print_table([row])
+        if args.out:
+            print("written:", write_json("ucs_tiny", {"machine": machine_info(), "cases": [row]}, args.out))
         if args.paper or args.paper_full:
             print("(--tiny: the paper size is skipped)")
         return [row]
@@ -372,7 +376,7 @@ def main(argv=None):
                "cases": rows}
     if pap is not None:
         payload["paper"] = pap
-    path = write_json("ucs", payload)
+    path = write_json("ucs", payload, args.out)
     print("\nwritten:", path)
     if ref is not None:
         png = os.path.join(os.path.dirname(path), "ucs.png")

@@ -1,0 +1,93 @@
+"""Smoke test of every benchmark script: ``python benchmarks/<script>.py --tiny --out DIR`` exits 0 and writes JSON.
+
+Scripts are discovered by glob: every ``benchmarks/bench_*.py`` and every other ``benchmarks/*.py``
+(not starting with ``_``) that declares a ``--tiny`` option, so a new benchmark is covered without
+editing this file.  Each runs in its own subprocess with a timeout, output into ``tmp_path`` (never
+``benchmarks/results``).  No timing is asserted.
+
+The selected scripts are run two at a time (the work is mostly single-threaded XLA compilation),
+once per session, by a module fixture; each test then checks its script.  Scripts whose tiny run
+compiles many models or gradients are marked ``slow`` (listed in ``SLOW`` with the reason), so that
+the default suite's share stays near 90 s on the 2-core machine.
+"""
+from __future__ import annotations
+
+import concurrent.futures
+import glob
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+TIMEOUT_S = 600  # per script; a hang, not a slow machine, should trip it
+
+# tiny runs that cannot be made short: each compiles several models, a gradient or runs an external code
+SLOW = {
+    "bench_calibrate": "a calibration: several hard UCS runs and a gradient iteration",
+    "bench_contact_stage": "compiles 6 engine steps (3 cases x 2 precisions)",
+    "bench_gradient": "compiles reverse-mode gradients through rollouts (tens of seconds each)",
+    "bench_lammps": "runs LAMMPS as well, in subprocesses",
+    "bench_scaling": "a fresh process per size, each compiling the full and beams-only steps",
+    "bench_speed_error": "three UCS runs in two precisions",
+}
+
+
+def discover():
+    out = []
+    for path in sorted(glob.glob(str(BENCH / "*.py"))):
+        name = Path(path).stem
+        if name.startswith("_"):
+            continue
+        if name.startswith("bench_") or "--tiny" in Path(path).read_text():
+            out.append(name)
+    return out
+
+
+SCRIPTS = discover()
+
+
+def _run(name: str, out_dir: Path) -> dict:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, MPLBACKEND="Agg", JAX_PLATFORMS="cpu")
+    cmd = [sys.executable, str(BENCH / f"{name}.py"), "--tiny", "--out", str(out_dir)]
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
+        rc, log = p.returncode, (p.stdout[-3000:] + "\n--- stderr ---\n" + p.stderr[-3000:])
+    except subprocess.TimeoutExpired:
+        rc, log = None, f"timed out after {TIMEOUT_S} s"
+    jsons = sorted(str(p) for p in out_dir.rglob("*.json"))
+    return {"rc": rc, "log": log, "json": jsons, "seconds": time.perf_counter() - t0}
+
+
+@pytest.fixture(scope="module")
+def smoke_runs(request, tmp_path_factory):
+    """Run every script selected in this session (after -k / -m), two at a time."""
+    names = []
+    for item in request.session.items:
+        if item.module is sys.modules[__name__] and hasattr(item, "callspec"):
+            names.append(item.callspec.params["script"])
+    base = tmp_path_factory.mktemp("bench_smoke")
+    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
+        futures = {n: pool.submit(_run, n, base / n) for n in dict.fromkeys(names)}
+        return {n: f.result() for n, f in futures.items()}
+
+
+@pytest.mark.parametrize(
+    "script", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in SCRIPTS]
+)
+def test_benchmark_tiny_run(script, smoke_runs):
+    res = smoke_runs[script]
+    assert res["rc"] is not None, f"{script}: {res['log']}"
+    assert res["rc"] == 0, f"{script} --tiny exited {res['rc']}:\n{res['log']}"
+    assert res["json"], f"{script} --tiny wrote no JSON into its --out directory:\n{res['log']}"
+
+
+def test_discovery_finds_the_benchmarks():
+    assert {"bench_engine", "bench_scaling", "bench_gradient", "bench_terms", "bench_speed_error"} <= set(SCRIPTS)
+    assert "lammps_export" not in SCRIPTS or "--tiny" in (BENCH / "lammps_export.py").read_text()
