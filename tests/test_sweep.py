@@ -1,0 +1,212 @@
+"""Batched sweeps (calibrate.sweep): batch = one by one, sharded = one device, failures isolated, resume."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import jax
+import numpy as np
+import pytest
+
+from bpmjax.model import ERR_NAN
+from bpmjax.packing.specimen import pack
+from bpmjax.ucs import build_ucs, load_config
+from calibrate.simulator import UCSProblem
+from calibrate.sweep import Range, Sweeper, design, read_sweep_file, run_members, run_sweep_file
+from bpmjax.scene import SceneError
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# a small, fast UCS test (242 spheres, float64; at 84 spheres the platens carry 2 MPa through a few contacts
+# and no beam breaks) run to 0.3 % strain: every member has the same length
+UCS_TOML = """
+[specimen]
+diameter = 0.010
+height = 0.020
+r_min = 0.0008
+r_max = 0.0011
+seed = 3
+[platens]
+speed = 0.4
+[simulation]
+precision = "float64"
+output_every = 2000
+"""
+STRAIN_END, N_POINTS, BATCH = 0.003, 6, 4
+NAMES = ("strain_threshold", "time_step_factor")
+# four members; the strain thresholds are low enough for beams to break within the run
+MEMBERS = {"strain_threshold": np.array([5.0e-4, 8.0e-4, 1.2e-3, 2.0e-3]), "time_step_factor": np.array([1.0, 0.9, 1.0, 0.8])}
+
+
+@pytest.fixture(scope="module")
+def setup(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "ucs.toml").write_text(UCS_TOML)
+    cfg = load_config(str(d / "ucs.toml"))
+    spec = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
+    return build_ucs(cfg, specimen=spec), d
+
+
+@pytest.fixture(scope="module")
+def sweeper(setup):
+    return Sweeper(setup[0], NAMES, STRAIN_END, N_POINTS)
+
+
+@pytest.fixture(scope="module")
+def batched(sweeper):
+    return run_members(sweeper, MEMBERS, np.arange(4), BATCH)
+
+
+def test_batched_equals_one_by_one(setup, sweeper, batched):
+    """Each member of the batch equals the same UCS run alone (unbatched, no shared rebuild), float64."""
+    prob = UCSProblem(setup[0], sweeper.n_points, sweeper.curve_every)
+    single = jax.jit(prob.curve)
+    assert np.all(batched.status == 0), batched.messages
+    assert np.nanmax(batched.curves["broken_beams"]) > 0  # the members do break beams: not only the elastic part
+    for i in range(4):
+        out = single({k: MEMBERS[k][i] for k in NAMES})
+        stress = np.asarray(out["stress"])
+        strain = prob.strain_grid() * MEMBERS["time_step_factor"][i]
+        ref = np.interp(batched.strain, strain, stress, right=np.nan)
+        scale = np.max(np.abs(stress))
+        np.testing.assert_allclose(batched.curves["axial_stress_MPa"][i], ref, rtol=0, atol=1e-9 * scale, equal_nan=True)
+    # a member with a smaller time step covers less strain: NaN past its end, never extrapolated
+    assert np.isnan(batched.curves["axial_stress_MPa"][3][-1]) and np.isfinite(batched.curves["axial_stress_MPa"][0][-1])
+    # metrics are the UCS scene's own (bpmjax.ucs.summarize) on each member's curve
+    assert np.all(np.isfinite(batched.metrics["ucs_mpa"])) and np.all(batched.metrics["ucs_mpa"] > 0)
+
+
+def test_unstable_member_is_flagged_and_isolated(sweeper, batched):
+    """A time step 4x the chosen one (about 2x the critical step) blows up that member only."""
+    bad = {k: v.copy() for k, v in MEMBERS.items()}
+    bad["time_step_factor"][1] = 4.0
+    res = run_members(sweeper, bad, np.arange(4), BATCH)
+    assert res.status[1] & ERR_NAN, res.messages[1]
+    assert "NaN" in res.messages[1] and "time step" in res.messages[1]
+    assert np.isnan(res.metrics["ucs_mpa"][1])
+    for i in (0, 2, 3):
+        assert res.status[i] == 0
+        np.testing.assert_allclose(res.curves["axial_stress_MPa"][i], batched.curves["axial_stress_MPa"][i],
+                                   rtol=1e-10, atol=1e-12, equal_nan=True)
+        assert res.metrics["ucs_mpa"][i] == pytest.approx(batched.metrics["ucs_mpa"][i], rel=1e-10)
+
+
+def test_sharded_on_four_host_devices_equals_single_device(setup, batched, tmp_path):
+    """The batch laid out over a 4-device mesh (XLA host devices) gives the single-device numbers."""
+    out = tmp_path / "sharded.npz"
+    script = textwrap.dedent(f"""
+        import jax, numpy as np
+        jax.config.update("jax_enable_x64", True)
+        assert len(jax.devices()) == 4, jax.devices()
+        from bpmjax.packing.specimen import pack
+        from bpmjax.ucs import build_ucs, load_config
+        from calibrate.sweep import sweep
+        cfg = load_config({str(setup[1] / 'ucs.toml')!r})
+        spec = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
+        members = {json.dumps({k: v.tolist() for k, v in MEMBERS.items()})}
+        res = sweep(build_ucs(cfg, specimen=spec), members, strain_end={STRAIN_END}, n_points={N_POINTS}, batch_size={BATCH})
+        np.savez({str(out)!r}, stress=res.curves["axial_stress_MPa"], status=res.status, ucs=res.metrics["ucs_mpa"])
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", PYTHONPATH=ROOT)
+    proc = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = np.load(out)
+    assert np.all(got["status"] == 0)
+    scale = np.nanmax(np.abs(batched.curves["axial_stress_MPa"]))
+    np.testing.assert_allclose(got["stress"], batched.curves["axial_stress_MPa"], rtol=0, atol=1e-9 * scale, equal_nan=True)
+    np.testing.assert_allclose(got["ucs"], batched.metrics["ucs_mpa"], rtol=1e-9)
+
+
+def test_resume_after_forced_stop_runs_each_member_once(setup):
+    """A sweep stopped after its first chunk resumes: no member is run twice, none is lost."""
+    d = setup[1]
+    text = textwrap.dedent(f"""
+        [sweep]
+        design = "grid"
+        batch_size = 2
+        strain_end = {STRAIN_END}
+        n_points = {N_POINTS}
+        config = "ucs.toml"
+        [parameters.strain_threshold]
+        low = 5.0e-4
+        high = 2.0e-3
+        scale = "log"
+        levels = 5
+    """)
+    (d / "sweep.toml").write_text(text)
+    out = d / "run"
+    first = []
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_first(idx, res):
+        first.extend(int(i) for i in idx)
+        raise Stop
+
+    with pytest.raises(Stop):
+        run_sweep_file(str(d / "sweep.toml"), str(out), progress=False, on_chunk=stop_after_first, log=lambda *a: None)
+    with h5py.File(out / "sweep.h5") as f:
+        assert f["done"][()].sum() == 2 and f.attrs["sweep"] == text
+    second = []
+    res = run_sweep_file(str(d / "sweep.toml"), str(out), progress=False,
+                         on_chunk=lambda idx, r: second.extend(int(i) for i in idx), log=lambda *a: None)
+    assert sorted(first) == [0, 1]
+    assert sorted(second) == [2, 3, 4]  # only what was not done, each once
+    with h5py.File(out / "sweep.h5") as f:
+        assert f["done"][()].all()
+        assert np.all(f["status"][()] == 0)
+        np.testing.assert_allclose(f["parameters/strain_threshold"][()], np.geomspace(5e-4, 2e-3, 5), rtol=1e-12)
+        assert f["curves/axial_stress_MPa"].shape == (5, N_POINTS)
+        assert f["metrics/ucs_mpa"].attrs["units"] == "MPa"
+    assert np.all(np.isfinite(res.metrics["ucs_mpa"]))
+    assert (out / "sweep.png").stat().st_size > 0
+    # a different sweep file in the same directory is refused, not mixed in
+    (d / "other.toml").write_text(text.replace("levels = 5", "levels = 3"))
+    with pytest.raises(SceneError, match="another sweep"):
+        run_sweep_file(str(d / "other.toml"), str(out), progress=False, log=lambda *a: None)
+
+
+def test_designs():
+    r = [Range("strain_threshold", 1e-3, 1e-2, "log", levels=3), Range("time_step_factor", 0.5, 1.0, levels=2)]
+    g = design(r, "grid")
+    assert len(g["strain_threshold"]) == 6
+    np.testing.assert_allclose(sorted(set(g["strain_threshold"])), [1e-3, np.sqrt(1e-5), 1e-2], rtol=1e-12)
+    for kind in ("lhs", "sobol"):
+        t = design(r, kind, members=16, seed=2)
+        u = np.log(t["strain_threshold"] / 1e-3) / np.log(10.0)  # back to the unit interval
+        assert u.min() >= 0 and u.max() <= 1
+        # space filling: each of 4 strata of each axis holds 4 of the 16 points (LHS exactly; scrambled Sobol too)
+        assert np.all(np.bincount(np.minimum((u * 4).astype(int), 3), minlength=4) == 4)
+        v = (t["time_step_factor"] - 0.5) / 0.5
+        assert np.all(np.bincount(np.minimum((v * 4).astype(int), 3), minlength=4) == 4)
+    with pytest.raises(ValueError, match="log range"):
+        Range("strain_threshold", 0.0, 1.0, "log")
+    with pytest.raises(ValueError, match="unknown parameter"):
+        Range("stiffness", 1.0, 2.0)
+
+
+@pytest.mark.parametrize("body, match", [
+    ("[sweep]\ndesign = 'random'\n[parameters.strain_threshold]\nlow = 1e-3\nhigh = 2e-3\n", "design"),
+    ("[sweep]\n", "no \\[parameters.NAME\\]"),
+    ("[parameters.stiffness]\nlow = 1\nhigh = 2\n", "unknown parameter"),
+    ("[parameters.strain_threshold]\nlow = 1e-3\n", "high: required"),
+    ("[parameters.strain_threshold]\nlow = 2e-3\nhigh = 1e-3\n", "low <= high"),
+    ("[sweep]\nbatch_size = 0\n[parameters.strain_threshold]\nlow = 1e-3\nhigh = 2e-3\n", "batch_size"),
+    ("[sweeps]\n", "unknown section"),
+])
+def test_sweep_file_errors_name_the_key(tmp_path, body, match):
+    p = tmp_path / "bad.toml"
+    p.write_text(body)
+    with pytest.raises(SceneError, match=match) as e:
+        read_sweep_file(str(p))
+    assert str(p) in str(e.value)
+
+
+def test_shipped_sweep_file_is_valid():
+    from calibrate.cli import DEFAULT_SWEEP
+
+    sf = read_sweep_file(DEFAULT_SWEEP)
+    t = sf.table()
+    assert len(t["strain_threshold"]) == sf.options["members"]
