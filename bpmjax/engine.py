@@ -237,7 +237,11 @@ def step(model, params, state):
     else:
         q = state.quaternion
     if spec.n_walls:
-        state = state._replace(wall_position=state.wall_position + dt * params.walls.velocity)
+        # from the reference point and the clock, not by adding v dt each step: in float32 a wall at
+        # z = 24 mm moving 0.4 m/s with dt = 4.8e-8 s travels 2.4 % short after 30,000 additions
+        # (each v dt of 8.6 ulps is rounded the same way), the clock drifts 1e-5
+        wall_time = state.time + dt
+        state = state._replace(wall_position=(params.walls.point + wall_time * params.walls.velocity).astype(x.dtype))
     # loads at the new configuration (damping sees the half-step velocity)
     tot = _total_loads(model, params, state, x, q, v, w, mass, inertia)
     force, torque = tot["force"], tot["torque"]
