@@ -21,9 +21,12 @@ peak memory of one does not pollute another):
   K = 250 at 50k (not in the default run: on the shared, overloaded machine a 50k-step gradient
   took longer than the time budget of this benchmark).
 
-Compiled ahead of time (``jit(...).lower(E).compile()``, compile time reported), then timed:
+Compiled ahead of time (``jit(...).lower(E).compile()``, compile time reported), then timed in wall
+time (``perf_counter``) and the process's CPU time (``process_time``, all threads; on the shared
+machine wall time is mostly the other jobs' load, so the plot uses CPU time):
 median (min-max) of 3 calls at 1k steps, 2 at 5k, ONE at 20k and 50k (a long gradient takes
-minutes on the shared 2-core machine; those rows have no spread).  Memory: ``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of the case's process at the end
+minutes on the shared 2-core machine; those rows have no spread).  Memory:
+``resource.getrusage(RUSAGE_SELF).ru_maxrss`` of the case's process at the end
 (host RAM); ``rss_before_mib`` is the resident size after building the model and before compiling,
 so ``peak - before`` is what compiling and running the case added.  The un-checkpointed gradient is
 capped: it is not run when the memory extrapolated linearly from the previous step count exceeds
@@ -91,14 +94,16 @@ def child(job: dict) -> dict:
     t0 = time.perf_counter()
     fn = fn.lower(e0).compile()
     compile_s = time.perf_counter() - t0
-    times = []
+    times, cpu = [], []
     for _ in range(job["repeats"]):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = jax.block_until_ready(fn(e0))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     med = float(np.median(times))
     return {**job, "n_particles": len(x), "n_beams": len(pairs), "dt_s": dt,
             "seconds_median": med, "seconds_min": min(times), "seconds_max": max(times),
+            "cpu_seconds_median": float(np.median(cpu)), "cpu_seconds_min": min(cpu), "cpu_seconds_max": max(cpu),
             "us_per_step_median": med / n * 1e6, "compile_s": compile_s,
             "value": np.asarray(out).tolist(), "rss_before_mib": rss0,
             "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
@@ -139,8 +144,8 @@ def plot(rows, path):
         if not sel:
             continue
         n = [r["steps"] for r in sel]
-        t = np.array([r["seconds_median"] for r in sel])
-        err = [t - [r["seconds_min"] for r in sel], np.array([r["seconds_max"] for r in sel]) - t]
+        t = np.array([r["cpu_seconds_median"] for r in sel])
+        err = [t - [r["cpu_seconds_min"] for r in sel], np.array([r["cpu_seconds_max"] for r in sel]) - t]
         ax[0].errorbar(n, t, yerr=err, marker="o", capsize=3, label=name, color=f"C{i}")
         ax[1].plot(n, [r["peak_rss_mib"] - r["rss_before_mib"] for r in sel], "o-", label=name, color=f"C{i}")
         skipped = [r for r in rows if label(r) == name and r.get("skipped")]
@@ -152,7 +157,7 @@ def plot(rows, path):
         a.set_yscale("log")
         a.set_xlabel("rollout steps")
         a.legend(fontsize=7)
-    ax[0].set_ylabel("wall time per call (s), median, bars min-max")
+    ax[0].set_ylabel("CPU time per call (s, process_time), median, bars min-max")
     ax[1].set_ylabel("peak RSS added by compile + run (MiB)")
     fig.suptitle(f"gradient of the final beam energy w.r.t. beam Young's modulus, {rows[0].get('n_particles', '?')} "
                  f"particles, float64")
@@ -210,9 +215,11 @@ def main(argv=None):
                    None)
         if fwd is not None and "seconds_median" in r:
             r["time_ratio_to_forward"] = r["seconds_median"] / fwd["seconds_median"]
+            r["cpu_ratio_to_forward"] = r["cpu_seconds_median"] / fwd["cpu_seconds_median"]
     print(f"\n{rows[0].get('n_particles', '?')} particles; median [min-max] of the repeats; "
           f"memory = peak RSS of the case's process (added = peak - RSS before compiling)")
-    print(f"{'steps':>6s} {'case':12s} {'time s':>24s} {'x forward':>9s} {'peak RSS MiB':>12s} {'added MiB':>9s} "
+    print(f"{'steps':>6s} {'case':12s} {'wall s':>24s} {'x fwd':>6s} {'CPU s':>24s} {'x fwd':>6s} "
+          f"{'peak RSS MiB':>12s} {'added MiB':>9s} "
           f"{'compile s':>9s} {'dLoss/dE (J/Pa)':>16s}")
     for r in rows:
         if r.get("skipped"):
@@ -222,8 +229,10 @@ def main(argv=None):
             print(f"{r['steps']:6d} {label(r):12s} FAILED")
             continue
         t = f"{r['seconds_median']:.2f} [{r['seconds_min']:.2f}-{r['seconds_max']:.2f}]"
+        c = f"{r['cpu_seconds_median']:.2f} [{r['cpu_seconds_min']:.2f}-{r['cpu_seconds_max']:.2f}]"
         v = r["value"][0] if isinstance(r["value"], list) else r["value"]
-        print(f"{r['steps']:6d} {label(r):12s} {t:>24s} {r.get('time_ratio_to_forward', float('nan')):9.2f} "
+        print(f"{r['steps']:6d} {label(r):12s} {t:>24s} {r.get('time_ratio_to_forward', float('nan')):6.2f} "
+              f"{c:>24s} {r.get('cpu_ratio_to_forward', float('nan')):6.2f} "
               f"{r['peak_rss_mib']:12.0f} {r['peak_rss_mib'] - r['rss_before_mib']:9.0f} "
               f"{r['compile_s']:9.1f} {v:16.6e}")
     os.makedirs(args.out, exist_ok=True)

@@ -28,6 +28,11 @@ count per call falls with N (1.2e5 / N, between 10 and 120; the total strain sta
 N >= 20k a call is only 10 steps: neighbour-list rebuilds (about 1.4 per 1000 steps here) are
 then mostly outside the timed window, so the full-step figure at that size is a little low.
 
+Two clocks: wall time (``perf_counter``) and the process's CPU time (``process_time``, all threads)
+of each call.  On the shared machine (load average up to ~14 on 2 cores during the committed run)
+wall time mostly measures the other jobs; CPU time measures the work, so the fit and the plot use
+CPU time first (wall-time fits are in the JSON and the table too).
+
 One time step for all sizes: 0.5 x the critical step of the 1000-particle full model in float64
 (the lattice, radii and stiffnesses are the same at every size, so the limit is too).
 
@@ -78,9 +83,13 @@ def child(job: dict) -> list:
         speed = SPEED * job["side"] / REF_SIDE  # m/s: the same strain rate (about 95 1/s) at every size
         c = bcs.Case(CASE_OF[step], job["precision"], x, r, pairs, speed, job["steps"], job["dt"])
         setup_s = time.perf_counter() - t0
+        cpu = []
         for _ in range(job["repeats"]):
+            t_cpu = time.process_time()
             c.call()
+            cpu.append(time.process_time() - t_cpu)
         row = c.row(job["dt"])
+        cpu_per = [1e6 * t / (job["steps"] * row["n_particles"]) for t in cpu]
         rows.append({
             "step": step,
             "precision": job["precision"],
@@ -91,6 +100,9 @@ def child(job: dict) -> list:
             "us_per_particle_step": row["us_per_particle_step"],
             "us_per_particle_step_min": row["us_per_particle_step_min"],
             "us_per_particle_step_max": row["us_per_particle_step_max"],
+            "cpu_us_per_particle_step": float(np.median(cpu_per)),
+            "cpu_us_per_particle_step_min": min(cpu_per),
+            "cpu_us_per_particle_step_max": max(cpu_per),
             "compile_s": row["compile_s"],
             "setup_incl_compile_and_warmup_s": setup_s,
             "rebuilds_per_1000_steps": row.get("rebuilds_per_1000_steps"),
@@ -119,15 +131,15 @@ def run_child(job: dict, timeout: float) -> list:
     return rows
 
 
-def fit_exponent(rows, step, precision):
+def fit_exponent(rows, step, precision, key="us_per_particle_step"):
     sel = sorted((r for r in rows if r["step"] == step and r["precision"] == precision and not r.get("failed")),
                  key=lambda r: r["n_particles"])
     if len(sel) < 2:
         return None
     n = np.log([r["n_particles"] for r in sel])
-    y = np.log([r["us_per_particle_step"] for r in sel])
+    y = np.log([r[key] for r in sel])
     slope, intercept = np.polyfit(n, y, 1)
-    return {"step": step, "precision": precision, "slope_us_per_particle_step": float(slope),
+    return {"step": step, "precision": precision, "metric": key, "slope_us_per_particle_step": float(slope),
             "time_per_step_exponent": float(1.0 + slope), "prefactor_us": float(np.exp(intercept)),
             "sizes": [r["n_particles"] for r in sel]}
 
@@ -145,12 +157,15 @@ def plot(rows, fits, path):
         if not sel:
             continue
         n = np.array([r["n_particles"] for r in sel])
-        y = np.array([r["us_per_particle_step"] for r in sel])
-        lo = y - np.array([r["us_per_particle_step_min"] for r in sel])
-        hi = np.array([r["us_per_particle_step_max"] for r in sel]) - y
-        f = next((f for f in fits if f["step"] == step and f["precision"] == prec), None)
-        lab = f"{step}, {prec}" + (f" (time/step ~ N^{f['time_per_step_exponent']:.2f})" if f else "")
+        y = np.array([r["cpu_us_per_particle_step"] for r in sel])
+        lo = y - np.array([r["cpu_us_per_particle_step_min"] for r in sel])
+        hi = np.array([r["cpu_us_per_particle_step_max"] for r in sel]) - y
+        f = next((f for f in fits if f["step"] == step and f["precision"] == prec
+                  and f["metric"] == "cpu_us_per_particle_step"), None)
+        lab = f"{step}, {prec}" + (f" (CPU time/step ~ N^{f['time_per_step_exponent']:.2f})" if f else "")
         ax[0].errorbar(n, y, yerr=[lo, hi], marker="os^v"[k], capsize=3, label=lab, color=f"C{k}")
+        ax[0].plot(n, [r["us_per_particle_step"] for r in sel], ls=":", marker="os^v"[k], mfc="none", color=f"C{k}",
+                   alpha=0.6)
         ax[1].plot(n, [r["peak_rss_mib"] for r in sel], marker="os^v"[k], color=f"C{k}", label=f"{step}, {prec}")
         ax[2].plot(n, [r["compile_s"] for r in sel], marker="os^v"[k], color=f"C{k}", label=f"{step}, {prec}")
     for a in ax:
@@ -158,8 +173,8 @@ def plot(rows, fits, path):
         a.set_xlabel("particles N")
         a.legend(fontsize=7)
     ax[0].set_yscale("log")
-    ax[0].set_ylabel("time per particle-step (us), median, bars min-max")
-    ax[0].set_title("flat line = linear scaling")
+    ax[0].set_ylabel("CPU time per particle-step (us), median, bars min-max")
+    ax[0].set_title("solid: CPU time, dotted: wall time (shared machine); flat = linear", fontsize=9)
     ax[1].set_yscale("log")
     ax[1].set_ylabel("peak RSS of the process (MiB)")
     ax[2].set_ylabel("compile time (s)")
@@ -201,23 +216,26 @@ def main(argv=None):
                 else:
                     print(f"  N={n:6d} {prec} {row['step']:5s}: {row['us_per_particle_step']:.3f} us/particle-step, "
                           f"compile {row['compile_s']:.1f} s, peak RSS {row['peak_rss_mib']:.0f} MiB", flush=True)
-    fits = [f for f in (fit_exponent(rows, s, p) for s in ("full", "beams") for p in precisions) if f]
+    fits = [f for f in (fit_exponent(rows, s, p, key) for key in ("cpu_us_per_particle_step", "us_per_particle_step")
+                        for s in ("full", "beams") for p in precisions) if f]
 
     print(f"\ndt = {dt:.3g} s (0.5 x critical of the 1000-particle full model); median [min-max] of {repeats} calls")
-    print(f"{'step':5s} {'dtype':8s} {'N':>7s} {'beams':>7s} {'steps/call':>10s} {'us/particle-step':>24s} "
-          f"{'compile s':>9s} {'peak RSS MiB':>12s} {'RSS before MiB':>14s}")
+    print(f"{'step':5s} {'dtype':8s} {'N':>7s} {'beams':>7s} {'steps/call':>10s} {'wall us/particle-step':>24s} "
+          f"{'CPU us/particle-step':>24s} {'compile s':>9s} {'peak RSS MiB':>12s} {'RSS before MiB':>14s}")
     for row in rows:
         if row.get("failed"):
             print(f"{row['step']:5s} {row['precision']:8s} {row['side'] ** 3:7d} FAILED")
             continue
         spread = (f"{row['us_per_particle_step']:.3f} [{row['us_per_particle_step_min']:.3f}-"
                   f"{row['us_per_particle_step_max']:.3f}]")
+        cspread = (f"{row['cpu_us_per_particle_step']:.3f} [{row['cpu_us_per_particle_step_min']:.3f}-"
+                   f"{row['cpu_us_per_particle_step_max']:.3f}]")
         print(f"{row['step']:5s} {row['precision']:8s} {row['n_particles']:7d} {row['n_beams']:7d} "
-              f"{row['steps_per_call']:10d} {spread:>24s} {row['compile_s']:9.1f} {row['peak_rss_mib']:12.0f} "
+              f"{row['steps_per_call']:10d} {spread:>24s} {cspread:>24s} {row['compile_s']:9.1f} {row['peak_rss_mib']:12.0f} "
               f"{row['rss_before_build_mib']:14.0f}")
     print("\npower-law fit of us/particle-step = a N^s  (time per step ~ N^(1+s)):")
     for f in fits:
-        print(f"  {f['step']:5s} {f['precision']}: s = {f['slope_us_per_particle_step']:+.3f}, "
+        print(f"  {f['metric']:26s} {f['step']:5s} {f['precision']}: s = {f['slope_us_per_particle_step']:+.3f}, "
               f"time per step ~ N^{f['time_per_step_exponent']:.3f}")
     os.makedirs(args.out, exist_ok=True)
     name = "scaling_tiny" if args.tiny else "scaling"

@@ -25,7 +25,8 @@ Variants (each compiled on its own, ``engine.advance.lower(...).compile()``):
 
 The compiled variants take turns call by call (round robin), so load from other jobs on the
 machine hits them alike.  Reported per variant: median and min-max of us/particle-step over
-``--repeats`` calls of ``--steps`` steps, the ratio to the baseline's median, the number of
+``--repeats`` calls of ``--steps`` steps, in wall time and in the process's CPU time (the shared
+machine's load makes wall time noisy; CPU time measures the work), the ratio to the baseline's median, the number of
 instructions in the optimised HLO and XLA's flop estimate (``compiled.cost_analysis()``).
 """
 from __future__ import annotations
@@ -107,19 +108,22 @@ class Variant:
             self.flops = float("nan")
         self.state, _ = self.compiled(model, self.params, self.state)  # warm-up, not timed
         jax.block_until_ready(self.state)
-        self.samples = []
+        self.samples, self.cpu = [], []
 
     def call(self):
         import jax
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         self.state, meas = self.compiled(self.model, self.params, self.state)
         jax.block_until_ready(self.state)
         self.samples.append(time.perf_counter() - t0)
+        self.cpu.append(time.process_time() - c0)
 
     def row(self):
         per = [1e6 * s / (self.steps * self.n) for s in self.samples]
-        return {"term": self.term, "variant": self.name, "n_particles": self.n, "steps_per_call": self.steps,
+        cpu = [1e6 * s / (self.steps * self.n) for s in self.cpu]
+        return {"cpu_us_per_particle_step": statistics.median(cpu), "cpu_us_per_particle_step_min": min(cpu),
+                "cpu_us_per_particle_step_max": max(cpu),"term": self.term, "variant": self.name, "n_particles": self.n, "steps_per_call": self.steps,
                 "repeats": len(per), "us_per_particle_step": statistics.median(per),
                 "us_per_particle_step_min": min(per), "us_per_particle_step_max": max(per),
                 "compile_s": self.compile_s, "hlo_instructions": self.hlo_instructions, "hlo_sha1": self.hlo_hash,
@@ -135,15 +139,15 @@ def plot(rows, path):
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.5))
     labels = [f"{r['term']}: {r['variant']}" if r["term"] != "baseline" else "baseline" for r in rows]
     y = np.arange(len(rows))[::-1]
-    med = np.array([r["us_per_particle_step"] for r in rows])
-    lo = med - [r["us_per_particle_step_min"] for r in rows]
-    hi = np.array([r["us_per_particle_step_max"] for r in rows]) - med
+    med = np.array([r["cpu_us_per_particle_step"] for r in rows])
+    lo = med - [r["cpu_us_per_particle_step_min"] for r in rows]
+    hi = np.array([r["cpu_us_per_particle_step_max"] for r in rows]) - med
     colors = ["k" if r["term"] in ("baseline", "(all)") else ("C0" if "zero" in r["variant"] else "C1") for r in rows]
     ax.barh(y, med, xerr=[lo, hi], color=colors, alpha=0.75, capsize=3)
-    ax.axvline(rows[0]["us_per_particle_step"], color="k", lw=0.7, ls="--")
+    ax.axvline(rows[0]["cpu_us_per_particle_step"], color="k", lw=0.7, ls="--")
     ax.set_yticks(y)
     ax.set_yticklabels(labels, fontsize=8)
-    ax.set_xlabel("time per particle-step (us), median, bars min-max")
+    ax.set_xlabel("CPU time per particle-step (us, process_time), median, bars min-max")
     ax.set_title(f"cost of each optional term, {rows[0]['n_particles']} particles, float32 "
                  "(black: off, blue: compiled with zero coefficient, orange: on)", fontsize=9)
     fig.tight_layout()
@@ -177,18 +181,23 @@ def main(argv=None):
         for c in cases:
             c.call()
     rows = [c.row() for c in cases]
-    base = rows[0]["us_per_particle_step"]
+    base, cbase = rows[0]["us_per_particle_step"], rows[0]["cpu_us_per_particle_step"]
     for row in rows:
         row["ratio_to_baseline"] = row["us_per_particle_step"] / base
+        row["cpu_ratio_to_baseline"] = row["cpu_us_per_particle_step"] / cbase
         row["same_hlo_as_baseline"] = row["hlo_sha1"] == rows[0]["hlo_sha1"]
     print(f"\nN = {len(r)} particles, {len(pairs)} beams, float32, dt = {dt:.3g} s, {steps} steps x {repeats} "
           f"repeats (round robin)")
-    print(f"{'term':16s} {'variant':15s} {'us/particle-step':>24s} {'x baseline':>10s} {'HLO instr':>9s} "
+    print(f"{'term':16s} {'variant':15s} {'wall us/particle-step':>24s} {'x base':>6s} {'CPU us/particle-step':>24s} "
+          f"{'x base':>6s} {'HLO instr':>9s} "
           f"{'same HLO':>8s} {'XLA flops':>10s} {'compile s':>9s}")
     for row in rows:
         spread = (f"{row['us_per_particle_step']:.3f} [{row['us_per_particle_step_min']:.3f}-"
                   f"{row['us_per_particle_step_max']:.3f}]")
-        print(f"{row['term']:16s} {row['variant']:15s} {spread:>24s} {row['ratio_to_baseline']:10.3f} "
+        cspread = (f"{row['cpu_us_per_particle_step']:.3f} [{row['cpu_us_per_particle_step_min']:.3f}-"
+                   f"{row['cpu_us_per_particle_step_max']:.3f}]")
+        print(f"{row['term']:16s} {row['variant']:15s} {spread:>24s} {row['ratio_to_baseline']:6.3f} {cspread:>24s} "
+              f"{row['cpu_ratio_to_baseline']:6.3f} "
               f"{row['hlo_instructions']:9d} {str(row['same_hlo_as_baseline']):>8s} {row['xla_flops_estimate']:10.3g} "
               f"{row['compile_s']:9.1f}")
     os.makedirs(args.out, exist_ok=True)
