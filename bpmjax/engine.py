@@ -154,11 +154,12 @@ def _init(model, params, position, velocity, angular_velocity, quaternion, damag
     damage = jnp.zeros((spec.n_beams,), dtype) if damage is None else jnp.asarray(damage, dtype)
     v, w = _prescribe(spec, params, topo, v, w)
     zero = jnp.zeros((), dtype)
-    cstate = wall_position = None
+    cstate = wall_position = wall_travel = None
     if spec.contacts is not None:
         cstate = contact_stage.init_state(spec, position, topo.radius, spec.n_walls)
         if spec.n_walls:
             wall_position = jnp.asarray(params.walls.point, dtype)
+            wall_travel = jnp.zeros_like(wall_position)
     state = State(
         position=position,
         quaternion=jnp.asarray(quaternion, dtype),
@@ -174,6 +175,7 @@ def _init(model, params, position, velocity, angular_velocity, quaternion, damag
         external_work=zero,
         contact=cstate,
         wall_position=wall_position,
+        wall_travel=wall_travel,
     )
     mass, inertia = particle_mass(params, topo)
     # loads at t = 0 with the tangential springs as they are: dt = 0, so the contact stage
@@ -237,11 +239,9 @@ def step(model, params, state):
     else:
         q = state.quaternion
     if spec.n_walls:
-        # from the reference point and the clock, not by adding v dt each step: in float32 a wall at
-        # z = 24 mm moving 0.4 m/s with dt = 4.8e-8 s travels 2.4 % short after 30,000 additions
-        # (each v dt of 8.6 ulps is rounded the same way), the clock drifts 1e-5
-        wall_time = state.time + dt
-        state = state._replace(wall_position=(params.walls.point + wall_time * params.walls.velocity).astype(x.dtype))
+        # the travel is accumulated apart from the reference point (see State.wall_travel)
+        travel = state.wall_travel + dt * params.walls.velocity
+        state = state._replace(wall_travel=travel, wall_position=(params.walls.point + travel).astype(x.dtype))
     # loads at the new configuration (damping sees the half-step velocity)
     tot = _total_loads(model, params, state, x, q, v, w, mass, inertia)
     force, torque = tot["force"], tot["torque"]

@@ -124,7 +124,11 @@ class State(NamedTuple):
     dissipated: Any  # () J, work done by damping and contact damping (energy balance)
     external_work: Any  # () J, work done by prescribed motion, loads and gravity
     contact: Any = None  # contacts.ContactState or None
-    wall_position: Any = None  # (W,3) m, a point of each wall now
+    wall_position: Any = None  # (W,3) m, a point of each wall now (= walls.point + wall_travel)
+    # (W,3) m, each wall's travel since walls.point, accumulated on its own: adding v dt to a
+    # position of 24 mm in float32 rounds each 8.6-ulp increment the same way (2.4 % short after
+    # 30,000 steps); added to a travel that starts at 0 the rounding stays below 0.1 %
+    wall_travel: Any = None
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["topology"], meta_fields=["spec"])

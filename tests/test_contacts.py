@@ -464,3 +464,21 @@ def test_intact_beam_excludes_contact_and_broken_beam_becomes_contact():
                                rtol=1e-9, atol=1e-12 * energy.max())
     np.testing.assert_allclose(force[broken], hertz_force(e_star, 0.5 * R, overlap[broken]),
                                rtol=1e-9, atol=1e-12 * np.abs(force).max())
+
+
+def test_float32_wall_travel_is_not_biased_by_rounding():
+    """A float32 platen at z = 24 mm moving 0.4 m/s, dt 4.77e-8 s: after 30,000 steps it has
+    travelled v n dt.  Adding v dt (8.6 ulps of 24 mm) to the position each step would round the
+    same way every time: 2.4 % short.  The travel is accumulated from zero instead (State.wall_travel);
+    its rounding bound: n steps x half an ulp of the final travel, over the travel, about 0.1 %."""
+    model = build_model(np.zeros((1, 3)), np.full(1, R), NO_BEAMS, n_walls=1, precision="float32")
+    v, dt, n = 0.4, 4.77e-8, 30_000
+    cp = make_contact_params(model.spec, E_W, NU_W, 0.8, 0.5)
+    wp = make_wall_params(model.spec, [dict(point=[0, 0, 0.024], normal=[0, 0, -1], velocity=[0, 0, -v], youngs_modulus=E_W, poisson=NU_W, friction=MU_W)])
+    p = make_params(model.spec, [], contact=cp, walls=wp, dt=dt)
+    final, _ = engine.advance(model, p, init(model, p, np.zeros((1, 3))), n)
+    travel = 0.024 - float(final.wall_position[0, 2])
+    exact = v * n * float(np.float32(dt))
+    bound = n * 0.5 * float(np.spacing(np.float32(exact))) / exact + 2 * float(np.spacing(np.float32(0.024))) / exact
+    assert abs(travel / exact - 1) < bound
+    assert bound < 2e-3

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 
 from bpmjax.model import ERR_NAN
-from bpmjax.packing.specimen import pack
-from bpmjax.ucs import build_ucs, load_config
+from bpmjax.ucs import build_ucs, load_config, load_specimen
 from calibrate.simulator import UCSProblem
 from calibrate.sweep import Range, Sweeper, design, read_sweep_file, run_members, run_sweep_file
 from bpmjax.scene import SceneError
@@ -44,8 +43,9 @@ def setup(tmp_path_factory):
     d = tmp_path_factory.mktemp("sweep")
     (d / "ucs.toml").write_text(UCS_TOML)
     cfg = load_config(str(d / "ucs.toml"))
-    spec = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
-    return build_ucs(cfg, specimen=spec), d
+    # packed from the config as the CLI does: the resume test's runs then compile the same program
+    # (the session's compilation cache serves it)
+    return build_ucs(cfg, specimen=load_specimen(cfg)), d
 
 
 @pytest.fixture(scope="module")
@@ -99,11 +99,10 @@ def test_sharded_on_four_host_devices_equals_single_device(setup, batched, tmp_p
         import jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         assert len(jax.devices()) == 4, jax.devices()
-        from bpmjax.packing.specimen import pack
-        from bpmjax.ucs import build_ucs, load_config
+        from bpmjax.ucs import build_ucs, load_config, load_specimen
         from calibrate.sweep import sweep
         cfg = load_config({str(setup[1] / 'ucs.toml')!r})
-        spec = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
+        spec = load_specimen(cfg)
         members = {json.dumps({k: v.tolist() for k, v in MEMBERS.items()})}
         res = sweep(build_ucs(cfg, specimen=spec), members, strain_end={STRAIN_END}, n_points={N_POINTS}, batch_size={BATCH})
         np.savez({str(out)!r}, stress=res.curves["axial_stress_MPa"], status=res.status, ucs=res.metrics["ucs_mpa"])
@@ -124,7 +123,7 @@ def test_resume_after_forced_stop_runs_each_member_once(setup):
     text = textwrap.dedent(f"""
         [sweep]
         design = "grid"
-        batch_size = 2
+        batch_size = {BATCH}
         strain_end = {STRAIN_END}
         n_points = {N_POINTS}
         config = "ucs.toml"
@@ -132,7 +131,11 @@ def test_resume_after_forced_stop_runs_each_member_once(setup):
         low = 5.0e-4
         high = 2.0e-3
         scale = "log"
-        levels = 5
+        levels = 3
+        [parameters.time_step_factor]
+        low = 0.9
+        high = 1.0
+        levels = 2
     """)
     (d / "sweep.toml").write_text(text)
     out = d / "run"
@@ -148,22 +151,22 @@ def test_resume_after_forced_stop_runs_each_member_once(setup):
     with pytest.raises(Stop):
         run_sweep_file(str(d / "sweep.toml"), str(out), progress=False, on_chunk=stop_after_first, log=lambda *a: None)
     with h5py.File(out / "sweep.h5") as f:
-        assert f["done"][()].sum() == 2 and f.attrs["sweep"] == text
+        assert f["done"][()].sum() == BATCH and f.attrs["sweep"] == text
     second = []
     res = run_sweep_file(str(d / "sweep.toml"), str(out), progress=False,
                          on_chunk=lambda idx, r: second.extend(int(i) for i in idx), log=lambda *a: None)
-    assert sorted(first) == [0, 1]
-    assert sorted(second) == [2, 3, 4]  # only what was not done, each once
+    assert sorted(first) == [0, 1, 2, 3]
+    assert sorted(second) == [4, 5]  # only what was not done, each once
     with h5py.File(out / "sweep.h5") as f:
         assert f["done"][()].all()
         assert np.all(f["status"][()] == 0)
-        np.testing.assert_allclose(f["parameters/strain_threshold"][()], np.geomspace(5e-4, 2e-3, 5), rtol=1e-12)
-        assert f["curves/axial_stress_MPa"].shape == (5, N_POINTS)
+        np.testing.assert_allclose(f["parameters/strain_threshold"][()], np.repeat(np.geomspace(5e-4, 2e-3, 3), 2), rtol=1e-12)
+        assert f["curves/axial_stress_MPa"].shape == (6, N_POINTS)
         assert f["metrics/ucs_mpa"].attrs["units"] == "MPa"
     assert np.all(np.isfinite(res.metrics["ucs_mpa"]))
     assert (out / "sweep.png").stat().st_size > 0
     # a different sweep file in the same directory is refused, not mixed in
-    (d / "other.toml").write_text(text.replace("levels = 5", "levels = 3"))
+    (d / "other.toml").write_text(text.replace("levels = 3", "levels = 4"))
     with pytest.raises(SceneError, match="another sweep"):
         run_sweep_file(str(d / "other.toml"), str(out), progress=False, log=lambda *a: None)
 
@@ -210,3 +213,38 @@ def test_shipped_sweep_file_is_valid():
     sf = read_sweep_file(DEFAULT_SWEEP)
     t = sf.table()
     assert len(t["strain_threshold"]) == sf.options["members"]
+
+
+@pytest.mark.slow
+def test_two_processes_equal_single_process(setup, batched, tmp_path):
+    """Multi-host path: 2 processes (jax.distributed, gloo CPU collectives) x 2 host devices each
+    give the single-process numbers; process 0 gathers every member."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    script = textwrap.dedent(f"""
+        import sys, jax, numpy as np
+        pid = int(sys.argv[1])
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(coordinator_address="127.0.0.1:{port}", num_processes=2, process_id=pid)
+        jax.config.update("jax_enable_x64", True)
+        assert jax.process_count() == 2 and len(jax.devices()) == 4
+        from bpmjax.ucs import build_ucs, load_config, load_specimen
+        from calibrate.sweep import sweep
+        cfg = load_config({str(setup[1] / 'ucs.toml')!r})
+        members = {json.dumps({k: v.tolist() for k, v in MEMBERS.items()})}
+        res = sweep(build_ucs(cfg, specimen=load_specimen(cfg)), members, strain_end={STRAIN_END},
+                    n_points={N_POINTS}, batch_size={BATCH})
+        np.save({str(tmp_path)!r} + f"/p{{pid}}.npy", res.curves["axial_stress_MPa"])
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", PYTHONPATH=ROOT)
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for i in range(2)]
+    logs = [p.communicate(timeout=900)[0] for p in procs]
+    assert all(p.returncode == 0 for p in procs), "\n".join(log[-2000:] for log in logs)
+    scale = np.nanmax(np.abs(batched.curves["axial_stress_MPa"]))
+    for i in range(2):
+        got = np.load(tmp_path / f"p{i}.npy")
+        np.testing.assert_allclose(got, batched.curves["axial_stress_MPa"], rtol=0, atol=1e-9 * scale, equal_nan=True)
