@@ -107,6 +107,45 @@ def build_topology(positions, radii, beam_pairs, particle_material=None, groups=
     )
 
 
+# Input particles closer than this fraction of their radius sum are refused (see check_overlaps).
+MIN_SEPARATION = 0.5
+
+
+def check_overlaps(positions, radii, min_separation: float = MIN_SEPARATION):
+    """Refuse near-coincident input particles: centre distance < ``min_separation`` x (r_i + r_j).
+
+    The rule: an overlap up to half the radius sum is accepted (packings carry round-off
+    overlaps, jittered and touching bonded spheres a few per cent; a bonded pair carries no
+    contact while its beam is intact, an unbonded one is pushed apart by its Hertz contact);
+    deeper than that the pair is almost one particle, and once unbonded its contact energy
+    ``8/15 E* sqrt(R*) delta^2.5`` throws the particles apart at speeds no time step
+    resolves.  Raises ValueError naming the first pairs (indices, distance, radius sum).
+    """
+    x = np.asarray(positions, np.float64)
+    r = np.asarray(radii, np.float64)
+    if len(x) < 2 or not min_separation > 0:
+        return
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(x).query_pairs(min_separation * 2.0 * float(r.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.linalg.norm(x[j] - x[i], axis=1)
+    bad = np.nonzero(d < min_separation * (r[i] + r[j]))[0]
+    if len(bad) == 0:
+        return
+    bad = bad[np.lexsort((j[bad], i[bad]))]
+    shown = ", ".join(
+        f"{int(i[k])} and {int(j[k])} (distance {d[k]:.4g} m, radius sum {r[i[k]] + r[j[k]]:.4g} m)" for k in bad[:5]
+    )
+    more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
+    raise ValueError(
+        f"{len(bad)} pairs of particles are near-coincident (centre distance below {min_separation:g} x their "
+        f"radius sum): {shown}{more}; move or remove one particle of each pair (or repack the specimen)"
+    )
+
+
 def cast_topology(topo: Topology, dtype) -> Topology:
     """Float arrays to the model dtype, integer/bool arrays kept (as jax arrays)."""
     out = {}
@@ -198,6 +237,7 @@ def build_model(
     capacity_factor: float = 1.5,
     max_speed: float = 1.0,
     steps_per_contact: float = 20.0,
+    min_separation: float = MIN_SEPARATION,
     **spec_options,
 ) -> Model:
     """A ``Model`` from arrays. ``spec_options`` are ``Spec`` fields (breakage, precision, gravity, n_walls, ...).
@@ -205,9 +245,13 @@ def build_model(
     ``contacts=True`` compiles particle-particle Hertz–Mindlin contacts with a neighbour
     list of skin ``skin`` (m; default 0.2 x mean radius) sized ``capacity_factor`` x the
     pairs found now.  Walls (``n_walls`` > 0) need contact parameters too.
+
+    Particles closer than ``min_separation`` x their radius sum are refused with their
+    indices (``check_overlaps``; 0 turns the check off).
     """
     precision = spec_options.get("precision", "float64")
     check_precision(precision)
+    check_overlaps(positions, radii, min_separation)
     topo = build_topology(positions, radii, beam_pairs, particle_material, groups, seed)
     if n_materials is None:
         n_materials = int(np.max(topo.particle_material)) + 1 if len(topo.particle_material) else 1

@@ -52,10 +52,21 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
         f"{model.spec.precision}"
     )
     status = "complete"
+    checks = dict(
+        energy_tolerance=sim["energy_tolerance"] or None,  # 0: off
+        domain=None if sim["domain"] == "off" else sim["domain"],
+        critical_time_step=info["critical_time_step"]["critical"],
+    )
     try:
-        result = runner.run(model, params, state, steps, every, on_frame=on_frame, on_chunk=on_chunk, progress=progress, keep_frames=False)
+        result = runner.run(model, params, state, steps, every, on_frame=on_frame, on_chunk=on_chunk, progress=progress,
+                            keep_frames=False, **checks)
     except SimulationError as err:
-        writer.close(err.result.measures, status=f"failed: {err}")
+        # keep what was run: the frames written so far, the per-step measures up to the last sound chunk
+        writer.close(err.result.measures, status=f"failed: {err}", extra_attrs={"dt": info["dt"]})
+        with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+            json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": err.result.steps,
+                       "dt_s": info["dt"], "status": f"failed: {err}", "failed_step": err.step,
+                       "failed_quantity": err.quantity}, fh, indent=2)
         raise
     except BaseException:
         writer.abort()
@@ -97,9 +108,16 @@ def _cmd_ucs(args) -> int:
         f"specimen {setup.diameter * 1e3:.1f} mm x {setup.height * 1e3:.1f} mm, platen speed {setup.speed:g} m/s, "
         f"dt = {float(setup.params.dt):.3g} s, {cfg['simulation']['precision']}"
     )
+    from .ucs import QuasiStaticError
+
+    failed = None
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = run_ucs(setup, out_dir=args.out, progress=not args.quiet)
+        try:
+            res = run_ucs(setup, out_dir=args.out, progress=not args.quiet,
+                          quasi_static="warn" if args.allow_dynamic else "raise")
+        except QuasiStaticError as err:
+            failed, res = err, err.result
     for w in caught:
         print(f"bpmjax: warning: {w.message}", file=sys.stderr)
     s = res.summary
@@ -110,6 +128,10 @@ def _cmd_ucs(args) -> int:
         f"{s['steps']} steps in {s['wall_seconds']:.1f} s"
     )
     print(f"wrote {args.out}/curve.csv, summary.json, curve.png, cracks.png, run.h5, run.xdmf")
+    if failed is not None:
+        print(f"bpmjax: error: {failed} (the outputs are written, status 'not quasi-static'; "
+              f"pass --allow-dynamic to accept a dynamic test)", file=sys.stderr)
+        return 4
     return 0
 
 
@@ -144,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     u.add_argument("--paper", action="store_true", help="the seed paper's size: 50 mm x 100 mm, about 21,400 spheres (hours)")
     u.add_argument("--out", required=True, help="output directory")
     u.add_argument("--quiet", action="store_true", help="no progress bar")
+    u.add_argument(
+        "--allow-dynamic",
+        action="store_true",
+        help="accept a run that fails the quasi-static check (platen stresses differ by more than 5 %% before the peak): "
+        "warn instead of exiting with code 4",
+    )
     u.set_defaults(func=_cmd_ucs)
     try:
         from .packing.cli import add_parser as add_pack

@@ -5,12 +5,21 @@ from .model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLO
 
 
 class SimulationError(RuntimeError):
-    """A run that stopped because its state is not sound. ``step`` is where it was detected."""
+    """A run that stopped because its state is not sound.
 
-    def __init__(self, message: str, step: int | None = None, code: int = 0):
+    ``step``: the step where the fault was detected; ``code``: the ``ERR_*`` bits;
+    ``quantity``: what was out of bounds ("non-finite state", "energy growth",
+    "domain", ...); ``value``: its measured value (J, m or a count), when one applies;
+    ``result``: the partial ``RunResult`` (the chunks run before the fault), set by the runner.
+    """
+
+    def __init__(self, message: str, step: int | None = None, code: int = 0, quantity: str | None = None, value=None):
         super().__init__(message)
         self.step = step
         self.code = code
+        self.quantity = quantity
+        self.value = value
+        self.result = None
 
 
 _MESSAGES = {

@@ -33,6 +33,9 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "precision": ("str", "float64"),
         "gravity": ("vector", None),
         "rotation": ("bool", True),
+        # checks between chunks (bpmjax.runner.run): 0 turns the energy check off, "off" the domain
+        "energy_tolerance": ("number", 0.5),
+        "domain": ("domain", "auto"),
     },
     "particles": {
         "positions": ("any", None),
@@ -151,6 +154,10 @@ def _check(path, section, key, kind, value):
         if not ok:
             raise SceneError(f"{w}: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] (m), got {value!r}")
         return np.asarray(value, np.float64)
+    if kind == "domain":
+        if value in ("auto", "off"):
+            return value
+        return _check(path, section, key, "box", value).tolist()
     if kind == "indices":
         if value == "all":
             return value
@@ -240,6 +247,10 @@ def parse_scene(path: str | os.PathLike, text: str | None = None) -> Scene:
         raise SceneError(f"{_where(path, 'simulation', 'precision')}: expected \"float32\" or \"float64\", got {sim['precision']!r}")
     if sim["steps"] < 0:
         raise SceneError(f"{_where(path, 'simulation', 'steps')}: expected a non-negative integer")
+    if sim["energy_tolerance"] < 0:
+        raise SceneError(f"{_where(path, 'simulation', 'energy_tolerance')}: expected a positive fraction (0 turns the check off)")
+    if isinstance(sim["domain"], list) and not np.all(np.less(*sim["domain"])):
+        raise SceneError(f"{_where(path, 'simulation', 'domain')}: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] with min < max (m)")
     if sim["output_every"] is not None and sim["output_every"] <= 0:
         raise SceneError(f"{_where(path, 'simulation', 'output_every')}: expected a positive integer")
     if bm["breakage"] not in BREAKAGE_MODES:

@@ -343,8 +343,25 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
     }
 
 
-def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False, write_h5: bool = True) -> UCSResult:
-    """Load the specimen to the stop criterion; write outputs when ``out_dir`` is given."""
+class QuasiStaticError(RuntimeError):
+    """A UCS run whose platen stresses disagree (loading too fast); ``result`` holds the run (outputs written)."""
+
+    def __init__(self, message: str, result: "UCSResult"):
+        super().__init__(message)
+        self.result = result
+
+
+def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False, write_h5: bool = True,
+            quasi_static: str = "warn") -> UCSResult:
+    """Load the specimen to the stop criterion; write outputs when ``out_dir`` is given.
+
+    The quasi-static check (``summary["quasi_static"]``: error <= QS_WARN; ``summary["status"]``
+    says why not) acts by ``quasi_static``: "warn" (default, a ``UserWarning``), "raise"
+    (``QuasiStaticError`` after the outputs are written, as the ``bpmjax ucs`` command does)
+    or "ignore" (deliberately fast runs, e.g. calibration).
+    """
+    if quasi_static not in ("warn", "raise", "ignore"):
+        raise ValueError(f'quasi_static must be "warn", "raise" or "ignore", got {quasi_static!r}')
     from . import runner
     from .engine import energies
 
@@ -394,7 +411,8 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     t0 = time.perf_counter()
     try:
         res = runner.run(setup.model, setup.params, setup.state, max_steps, every, on_frame=on_frame,
-                         on_chunk=on_chunk, until=stop, progress=progress, keep_frames=False, description="ucs")
+                         on_chunk=on_chunk, until=stop, progress=progress, keep_frames=False, description="ucs",
+                         critical_time_step=setup.critical_time_step["critical"])
     except runner.SimulationError as err:
         if writer is not None:
             writer.close(err.result.measures, status=f"failed: {err}")
@@ -406,18 +424,27 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     wall = time.perf_counter() - t0
     curve = {k: np.asarray(v) for k, v in rows.items()}
     summary = summarize(setup, curve, res.steps, wall)
-    if summary["quasi_static_error"] > QS_WARN:
-        warnings.warn(
-            f"UCS: top and bottom platen stresses differ by {summary['quasi_static_error'] * 100:.1f} % before the peak "
+    qs = summary["quasi_static_error"]
+    summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
+    message = None
+    if not summary["quasi_static"]:
+        message = (
+            f"UCS: top and bottom platen stresses differ by {qs * 100:.1f} % before the peak "
             f"(limit {QS_WARN * 100:.0f} %): the loading speed {setup.speed:g} m/s is too fast for a quasi-static test; "
-            f"lower [platens] speed",
-            stacklevel=2,
+            f"lower [platens] speed"
         )
+        summary["status"] = f"not quasi-static: {message}"
+    else:
+        summary["status"] = "complete"
+    if message is not None and quasi_static == "warn":
+        warnings.warn(message, stacklevel=2)
     result = UCSResult(curve, summary, setup, res.state, res.steps, wall)
     if out_dir is not None:
         if writer is not None:
-            writer.close(res.measures, extra_attrs={"dt": dt})
+            writer.close(res.measures, status=summary["status"], extra_attrs={"dt": dt})
         write_outputs(result, out_dir)
+    if message is not None and quasi_static == "raise":
+        raise QuasiStaticError(message, result)
     return result
 
 
