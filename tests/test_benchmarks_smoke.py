@@ -83,6 +83,7 @@ def smoke_runs(request, tmp_path_factory):
 )
 def test_benchmark_tiny_run(script, smoke_runs):
     res = smoke_runs[script]
+    print(f"{script} --tiny: {res['seconds']:.1f} s wall (run two at a time)")
     assert res["rc"] is not None, f"{script}: {res['log']}"
     assert res["rc"] == 0, f"{script} --tiny exited {res['rc']}:\n{res['log']}"
     assert res["json"], f"{script} --tiny wrote no JSON into its --out directory:\n{res['log']}"
