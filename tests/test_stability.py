@@ -317,7 +317,10 @@ def test_ucs_at_ten_times_the_default_speed_fails_the_quasi_static_check(tmp_pat
     # stop soon after the peak: the check looks at the pre-peak curve only
     cfg.write_text(f"[platens]\nspeed = {speed}\n[loading]\nstop_fraction = 0.95\n")
     out = tmp_path / "ucs"
-    assert main(["ucs", "--config", str(cfg), "--out", str(out), "--quiet"]) == 4
+    try:
+        assert main(["ucs", "--config", str(cfg), "--out", str(out), "--quiet"]) == 4
+    finally:
+        jax.config.update("jax_enable_x64", True)  # the command chose float32 globally; the suite runs with x64 (conftest)
     err = capsys.readouterr().err
     assert "too fast for a quasi-static test" in err and "--allow-dynamic" in err
     s = json.loads((out / "summary.json").read_text())
