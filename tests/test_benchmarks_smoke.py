@@ -34,7 +34,12 @@ SLOW = {
     "bench_lammps": "runs LAMMPS as well, in subprocesses",
     "bench_scaling": "a fresh process per size, each compiling the full and beams-only steps",
     "bench_speed_error": "three UCS runs in two precisions",
+    "bench_sweep": "batched UCS sweep (measured 166 s tiny, run two at a time, load ~5)",
+    "stability": "long hard cases, several UCS runs (measured 157 s tiny, run two at a time, load ~5)",
 }
+# measured tiny wall times, two at a time, load average ~5 on the 2-core machine: calibrate 472 s,
+# contact_stage 326 s, gradient 115 s, lammps 54 s, scaling 58 s, speed_error 118 s (slow);
+# contacts 15 s, engine 26 s, pack 9 s, terms 94 s, ucs 71 s (default suite, ~110 s in all at that load)
 
 
 def discover():
