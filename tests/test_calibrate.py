@@ -107,6 +107,7 @@ def test_unreachable_poisson_is_reported_and_the_rest_still_fitted(medium, tmp_p
     assert saved["youngs_modulus"]["unit"] == "Pa"
 
 
+@pytest.mark.slow  # 245 s on 2 cores (three fits with gradient iterations): run with -m slow
 def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0)
     # scale_runs=0: the gradient stage from the first iteration (the one that has iterations to resume)
