@@ -13,7 +13,7 @@ The fit runs in three stages, each using what the physics gives for free:
    a linear quasi-static network): with both thresholds times k the curve up to failure
    becomes k sigma(eps/k), so k sets UCS.  Broyden's method in (log E_b, log k) on the
    hard model, starting from that Jacobian, meets E and UCS in a few hard runs (measured:
-   default problem 6 runs, E +0.01 %, UCS +1.4 %; 242-sphere test specimen 3 runs).
+   default problem 6 runs, E -2.5 %, UCS +1.4 %, both inside the 3 % tolerance; 242-sphere test specimen 3 runs).
 3. **Shape by gradients** (when the targets are not met yet, or a curve is given).
    Adam (optax, clipped) on the unconstrained thresholds (and optionally the Weibull
    modulus) through the UCS run, E_b kept at the best closed-form factor inside the loss
