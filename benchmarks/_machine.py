@@ -39,3 +39,29 @@ def write_json(name: str, payload: dict, out_dir: str | None = None) -> str:
     with open(path, "w") as fh:
         json.dump(payload, fh, indent=2)
     return path
+
+
+def rss_mib() -> float:
+    """Resident memory of this process now (MiB, /proc/self/status VmRSS); NaN where unavailable."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def save_results(name: str, payload: dict, out_dir: str | None, plot=None) -> str:
+    """Write ``<out_dir>/<name>.json`` and, with ``plot(png_path)``, ``<name>.png``; print both paths."""
+    path = write_json(name, payload, out_dir)
+    print("written:", path)
+    if plot is not None:
+        png = path[: -len(".json")] + ".png"
+        try:
+            plot(png)
+            print("written:", png)
+        except ImportError:
+            print("(matplotlib missing: no plot)")
+    return path

@@ -53,14 +53,6 @@ KS_BY_STEPS = {1000: [10, 100], 5000: [100], 20000: [100], 50000: [250]}  # K = 
 REPEATS = {1000: 3, 5000: 2, 20000: 1, 50000: 1}
 
 
-def _rss_mib():
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def child(job: dict) -> dict:
     import jax
 
@@ -90,7 +82,9 @@ def child(job: dict) -> dict:
 
     fn = jax.jit(loss) if job["mode"] == "forward" else jax.jit(jax.grad(loss))
     e0 = params.beam_youngs_modulus
-    rss0 = _rss_mib()
+    from _machine import rss_mib
+
+    rss0 = rss_mib()
     t0 = time.perf_counter()
     fn = fn.lower(e0).compile()
     compile_s = time.perf_counter() - t0
@@ -178,7 +172,7 @@ def main(argv=None):
     if args.child:
         print(json.dumps(child(json.loads(args.child))))
         return 0
-    from _machine import machine_info
+    from _machine import machine_info, save_results
 
     side, steps_list, ks_by = (4, [200], {200: [10]}, ) if args.tiny else (5, args.steps, KS_BY_STEPS)
     rows = []
@@ -244,15 +238,7 @@ def main(argv=None):
                               "model, before compiling; jax memory_stats() is None on CPU",
                "cap_mib": args.cap_mib, "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
                "rows": rows}
-    path = os.path.join(args.out, f"{name}.json")
-    with open(path, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    print("written:", path)
-    try:
-        plot(rows, os.path.join(args.out, f"{name}.png"))
-        print("written:", os.path.join(args.out, f"{name}.png"))
-    except ImportError:
-        print("(matplotlib missing: no plot)")
+    save_results(name, payload, args.out, lambda png: plot(rows, png))
     return 0
 
 

@@ -62,20 +62,14 @@ STEPS_BUDGET = 1.2e5  # particle-steps per timed call
 CASE_OF = {"full": "walls", "beams": "beams"}  # our names -> bench_contact_stage cases
 
 
-def _rss_mib():
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
 def child(job: dict) -> list:
     """The beams-only then the full step of one (N, precision) in this (fresh) process; returns the rows."""
     import bench_contact_stage as bcs  # sets jax_enable_x64 (a script)
     import jax
 
-    rss0 = _rss_mib()
+    from _machine import rss_mib
+
+    rss0 = rss_mib()
     x, r, pairs = bcs.block(job["side"])
     rows = []
     for step in ("beams", "full"):
@@ -197,7 +191,7 @@ def main(argv=None):
         return 0
 
     import bench_contact_stage as bcs
-    from _machine import machine_info
+    from _machine import machine_info, save_results
 
     sides, precisions, repeats = ([6], ["float32"], 2) if args.tiny else (args.sides, ["float32", "float64"], args.repeats)
     x, r, pairs = bcs.block(6 if args.tiny else 10)
@@ -246,15 +240,7 @@ def main(argv=None):
                               "JAX runtime (rss_before_build_mib); jax memory_stats() is None on CPU",
                "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]},
                "fits": fits, "rows": rows}
-    path = os.path.join(args.out, f"{name}.json")
-    with open(path, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    print("written:", path)
-    try:
-        plot(rows, fits, os.path.join(args.out, f"{name}.png"))
-        print("written:", os.path.join(args.out, f"{name}.png"))
-    except ImportError:
-        print("(matplotlib missing: no plot)")
+    save_results(name, payload, args.out, lambda png: plot(rows, fits, png))
     return 0
 
 

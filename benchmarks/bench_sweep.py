@@ -128,19 +128,9 @@ def main(argv=None):
         "headline": {"best_batch": best["batch"], "speedup_vs_loop": best["speedup_vs_loop"]},
         "units": "seconds, members per second, microseconds per particle-step, bytes",
     }
-    path = write_json("sweep", payload) if args.out is None else _write(args.out, payload)
+    path = write_json("sweep", payload, args.out)
     _plot(rows, loop_rate, os.path.join(os.path.dirname(path), "sweep.png"), n, steps)
     print(f"best: batch {best['batch']}, {best['speedup_vs_loop']:.2f}x the loop of single runs; wrote {path}")
-
-
-def _write(folder, payload):
-    import json
-
-    os.makedirs(folder, exist_ok=True)
-    path = os.path.join(folder, "sweep.json")
-    with open(path, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    return path
 
 
 def _plot(rows, loop_rate, path, n, steps):

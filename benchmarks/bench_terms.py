@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import os
 import statistics
 import sys
@@ -167,7 +166,7 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)  # a script (the walls model's float64 critical step)
     import bench_contact_stage as bcs
-    from _machine import machine_info
+    from _machine import machine_info, save_results
 
     n, steps, repeats = (5, 10, 2) if args.tiny else (args.n, args.steps, args.repeats)
     load_start = os.getloadavg()[0]
@@ -205,15 +204,7 @@ def main(argv=None):
     payload = {"benchmark": "terms", "tiny": args.tiny, "machine": machine_info(), "dt_s": dt,
                "critical_steps_s": crit, "speed_m_per_s": SPEED, "precision": "float32",
                "load_average_1min": {"start": load_start, "end": os.getloadavg()[0]}, "rows": rows}
-    path = os.path.join(args.out, f"{name}.json")
-    with open(path, "w") as fh:
-        json.dump(payload, fh, indent=2)
-    print("written:", path)
-    try:
-        plot(rows, os.path.join(args.out, f"{name}.png"))
-        print("written:", os.path.join(args.out, f"{name}.png"))
-    except ImportError:
-        print("(matplotlib missing: no plot)")
+    save_results(name, payload, args.out, lambda png: plot(rows, png))
     return 0
 
 
