@@ -233,7 +233,6 @@ class Sweeper:
             # the hard mask has no derivative: run hard forward with the soft derivative backward
             spec = dataclasses.replace(spec, breakage="straight_through")
         self.setup = self._with_batch_axis(setup, spec)
-        self.base_setup = setup
         strain_per_step = float(setup.params.dt) * setup.speed / setup.height
         end = strain_end if strain_end is not None else setup.config["loading"]["strain_limit"]
         self.curve_every = max(1, int(math.ceil(end / strain_per_step / n_points)))
