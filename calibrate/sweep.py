@@ -358,10 +358,25 @@ class Sweeper:
         curves = {k: np.interp(grid, strain, own[k], right=np.nan) for k in CURVES}
         metrics = {k: float("nan") for k in METRICS}
         if status == 0:
-            s = summarize(self.setup, own, self.n_steps, 0.0)
+            # metrics of the curve up to where the UCS scene's stop criterion ends a single run
+            # (after broken beams, stress below stop_fraction x the peak so far): a fixed-length
+            # member runs on, and the failed network re-hardening against the platens made the
+            # late maximum pass for the UCS (measured on the shipped sweep: "UCS" 171 MPa at the
+            # end of the run, E 0.44 GPa from a post-failure window; the first peak was 138 MPa)
+            end = _stop_index(own, self.setup.config["loading"]["stop_fraction"])
+            s = summarize(self.setup, {k: v[: end + 1] for k, v in own.items()}, self.n_steps, 0.0)
             metrics = {k: float(s[k]) for k in METRICS}
         return {"curves": curves, "metrics": metrics, "status": status,
                 "message": "ok" if status == 0 else describe(status)}
+
+
+def _stop_index(curve: dict, stop_fraction: float) -> int:
+    """Last curve index a UCS run (``bpmjax.ucs.run_ucs``) would record: the first point with broken
+    beams and stress below ``stop_fraction`` x the peak so far, or the end (at least index 2)."""
+    sig = curve["axial_stress_MPa"]
+    peak = np.maximum.accumulate(sig)
+    stop = np.nonzero((curve["broken_beams"] > 0) & (peak > 0) & (sig < stop_fraction * peak))[0]
+    return max(int(stop[0]), 2) if len(stop) else len(sig) - 1
 
 
 def sweep(setup, table: dict, *, strain_end: float | None = None, n_points: int = 50, batch_size="auto",
@@ -626,6 +641,7 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
         "batch_size": int(batch), "devices": ", ".join(str(d) for d in sweeper.devices),
         "units": "parameters SI (see each dataset's units); stresses MPa, moduli GPa, strains fractions",
     }
+    batch = int(math.ceil(min(int(batch), m) / nd) * nd)  # no chunk larger than the sweep
     log(f"sweep: {m} members ({o['design']}) over {', '.join(names)}; {setup.model.spec.n_particles} spheres, "
         f"{sweeper.n_steps} steps each, batches of {batch} on {nd} device(s)")
     writer = jax.process_index() == 0

@@ -248,3 +248,14 @@ def test_two_processes_equal_single_process(setup, batched, tmp_path):
     for i in range(2):
         got = np.load(tmp_path / f"p{i}.npy")
         np.testing.assert_allclose(got, batched.curves["axial_stress_MPa"], rtol=0, atol=1e-9 * scale, equal_nan=True)
+
+
+def test_metrics_stop_where_a_single_ucs_run_stops():
+    """A fixed-length member that fails, drops and re-hardens: the metrics use the curve up to the UCS
+    scene's stop criterion (first point with broken beams below stop_fraction x the peak so far)."""
+    from calibrate.sweep import _stop_index
+
+    sig = np.array([10.0, 50.0, 100.0, 120.0, 80.0, 60.0, 90.0, 150.0])
+    broken = np.array([0, 0, 1, 5, 20, 30, 31, 32], float)
+    assert _stop_index({"axial_stress_MPa": sig, "broken_beams": broken}, 0.6) == 5  # 60 < 0.6 x 120 is false at 4
+    assert _stop_index({"axial_stress_MPa": sig, "broken_beams": broken * 0}, 0.6) == len(sig) - 1  # nothing broke
