@@ -351,6 +351,13 @@ class QuasiStaticError(RuntimeError):
         self.result = result
 
 
+def softened(stress, broken, peak, stop_fraction):
+    """The stop criterion (scalars or arrays): beams have broken and the stress is below
+    ``stop_fraction`` x the peak so far.  Broken beams are required: without them a start-up
+    transient (the first points of a slow run, stress ~0.01 MPa) passed for a peak."""
+    return (broken > 0) & (peak > 0) & (stress < stop_fraction * peak)
+
+
 def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False, write_h5: bool = True,
             quasi_static: str = "warn") -> UCSResult:
     """Load the specimen to the stop criterion; write outputs when ``out_dir`` is given.
@@ -405,8 +412,8 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
         sig = rows["axial_stress_MPa"][-1]
         # softening needs broken beams: without that condition a start-up transient (the first
         # points of a slow run, stress ~0.01 MPa) passed for a peak and stopped the run after 140 steps
-        broke = rows["broken_beams"][-1] > 0
-        return broke and peak[0] > 0 and rows["axial_strain"][-1] > peak[1] and sig < ld["stop_fraction"] * peak[0]
+        past = rows["axial_strain"][-1] > peak[1]
+        return past and bool(softened(sig, rows["broken_beams"][-1], peak[0], ld["stop_fraction"]))
 
     t0 = time.perf_counter()
     try:

@@ -373,9 +373,10 @@ class Sweeper:
 def _stop_index(curve: dict, stop_fraction: float) -> int:
     """Last curve index a UCS run (``bpmjax.ucs.run_ucs``) would record: the first point with broken
     beams and stress below ``stop_fraction`` x the peak so far, or the end (at least index 2)."""
+    from bpmjax.ucs import softened
+
     sig = curve["axial_stress_MPa"]
-    peak = np.maximum.accumulate(sig)
-    stop = np.nonzero((curve["broken_beams"] > 0) & (peak > 0) & (sig < stop_fraction * peak))[0]
+    stop = np.nonzero(softened(sig, curve["broken_beams"], np.maximum.accumulate(sig), stop_fraction))[0]
     return max(int(stop[0]), 2) if len(stop) else len(sig) - 1
 
 
