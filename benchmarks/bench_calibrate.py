@@ -46,7 +46,7 @@ def main(argv=None) -> int:
     from scipy.optimize import minimize
 
     from bpmjax.packing.specimen import pack
-    from bpmjax.ucs import load_config, load_specimen
+    from bpmjax.scenes.ucs import load_config, load_specimen
     from calibrate.cli import DEFAULT_CONFIG
     from calibrate.fit import FitOptions, Fitter
     from calibrate.targets import SummaryTargets, rock_targets

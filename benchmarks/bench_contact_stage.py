@@ -38,10 +38,10 @@ jax.config.update("jax_enable_x64", True)  # a script, not the library: float64 
 
 import numpy as np  # noqa: E402
 
-from bpmjax import engine  # noqa: E402
-from bpmjax.bonding import bond_pairs, coordination_number  # noqa: E402
-from bpmjax.build import build_model, make_params  # noqa: E402
-from bpmjax.contact_stage import make_contact_params, make_wall_params  # noqa: E402
+from bpmjax.core import engine  # noqa: E402
+from bpmjax.packing.bonding import bond_pairs, coordination_number  # noqa: E402
+from bpmjax.core.build import build_model, make_params  # noqa: E402
+from bpmjax.contacts.stage import make_contact_params, make_wall_params  # noqa: E402
 
 SPACING = 1e-3  # m
 E_BEAM = 10e9  # Pa
@@ -97,7 +97,7 @@ def time_step(x, r, pairs, speed, safety=0.5):
     """One dt for every case: ``safety`` x the critical step of the beams + contacts + walls
     model in float64 (``bpmjax.timestep``: Lanczos on the beam stiffness, Hertz limit of an
     impact at ``max_speed`` for the contacts and walls)."""
-    from bpmjax.timestep import critical_time_step as full_critical
+    from bpmjax.core.timestep import critical_time_step as full_critical
 
     model, kw = setup("walls", "float64", x, r, pairs, speed)
     params = make_params(model.spec, beam_youngs_modulus=E_BEAM, dt=1e-9, **kw)

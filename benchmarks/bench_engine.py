@@ -20,7 +20,7 @@ from _machine import machine_info, write_json  # noqa: E402
 
 
 def block(n, spacing=1e-3, jitter=0.05, seed=0):
-    from bpmjax.bonding import bond_pairs
+    from bpmjax.packing.bonding import bond_pairs
 
     rng = np.random.default_rng(seed)
     g = np.arange(n) * spacing
@@ -34,9 +34,9 @@ def measure(precision, n_side, steps, repeats):
     import jax
     import jax.numpy as jnp
 
-    from bpmjax import engine
-    from bpmjax.build import Group, build_model, make_params
-    from bpmjax.timestep import critical_time_step
+    from bpmjax.core import engine
+    from bpmjax.core.build import Group, build_model, make_params
+    from bpmjax.core.timestep import critical_time_step
 
     x, r, pairs = block(n_side)
     z = x[:, 2]

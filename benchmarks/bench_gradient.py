@@ -60,9 +60,9 @@ def child(job: dict) -> dict:
     import jax.numpy as jnp
 
     from bench_engine import block
-    from bpmjax import engine
-    from bpmjax.build import Group, build_model, make_params
-    from bpmjax.timestep import critical_time_step
+    from bpmjax.core import engine
+    from bpmjax.core.build import Group, build_model, make_params
+    from bpmjax.core.timestep import critical_time_step
 
     x, r, pairs = block(job["side"])
     z = x[:, 2]

@@ -59,7 +59,7 @@ def make_specimen(diameter, height, r_min, r_max, seed, gap_tolerance):
 
 def material():
     """Beam, contact and damping numbers: the UCS scene's defaults (bpmjax.ucs), breakage off."""
-    from bpmjax.ucs import contact_modulus, load_config
+    from bpmjax.scenes.ucs import contact_modulus, load_config
 
     cfg = load_config()
     b, c = cfg["beams"], cfg["contacts"]
@@ -91,9 +91,9 @@ def geometry(x, r, layer):
 def build_bpmjax(x, r, pairs, bot, top, mat, speed, damping, precision, dt=None):
     import jax.numpy as jnp
 
-    from bpmjax import engine
-    from bpmjax.build import Group, build_model, make_params
-    from bpmjax.contact_stage import make_contact_params
+    from bpmjax.core import engine
+    from bpmjax.core.build import Group, build_model, make_params
+    from bpmjax.contacts.stage import make_contact_params
 
     groups = [Group("bottom", bot, velocity=[0.0, 0.0, speed], angular_velocity=[0.0, 0.0, 0.0]),
               Group("top", top, velocity=[0.0, 0.0, -speed], angular_velocity=[0.0, 0.0, 0.0])]
@@ -108,7 +108,7 @@ def build_bpmjax(x, r, pairs, bot, top, mat, speed, damping, precision, dt=None)
                                                      c["restitution"], c["friction"]))
     state = engine.init(model, params, x)
     if dt is None:
-        from bpmjax.timestep import critical_time_step
+        from bpmjax.core.timestep import critical_time_step
 
         crit = critical_time_step(model, params, state)
         return model, params, state, crit
@@ -119,7 +119,7 @@ def run_bpmjax(model, params, state0, n_steps, chunk):
     """Timed run of n_steps from state0 (compiled beforehand): (seconds, per-step F_z of the 2 groups, error)."""
     import jax
 
-    from bpmjax import engine
+    from bpmjax.core import engine
 
     s = state0
     forces, zs = [], []
@@ -139,7 +139,7 @@ def compile_bpmjax(model, params, state0, chunk):
     """Seconds of the first chunk minus one steady chunk (= compile time)."""
     import jax
 
-    from bpmjax import engine
+    from bpmjax.core import engine
 
     t0 = time.perf_counter()
     s, _ = engine.advance(model, params, state0, chunk)
@@ -184,8 +184,8 @@ def single_bond_check(lmp, workdir, mat, length=2.4e-3, radius=1.2e-3):
     """Force and torque on one bond, LAMMPS vs bpmjax, for four small deformations (max relative difference)."""
     import jax.numpy as jnp
 
-    from bpmjax import beams
-    from bpmjax.build import build_model, make_params
+    from bpmjax.core import beams
+    from bpmjax.core.build import build_model, make_params
 
     os.makedirs(workdir, exist_ok=True)
     x = np.array([[0.0, 0.0, 0.0], [length, 0.0, 0.0]])

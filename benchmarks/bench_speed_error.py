@@ -77,7 +77,7 @@ def pack_specimen(settings, scale=1.0):
 
 def run_point(specimen, precision, dt_safety, speed, kind, scale=1.0, strain_limit=STRAIN_LIMIT):
     from bench_ucs import warm_up
-    from bpmjax.ucs import build_ucs, load_config, run_ucs
+    from bpmjax.scenes.ucs import build_ucs, load_config, run_ucs
 
     row = {"kind": kind, "precision": precision, "dt_safety": dt_safety, "speed_m_s": speed, "radius_scale": scale,
            "n_particles": int(specimen.n_spheres)}

@@ -42,7 +42,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", args.precision == "float64")
     import jax.numpy as jnp
 
-    from bpmjax.ucs import build_ucs, load_config, load_specimen
+    from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
     from calibrate.cli import DEFAULT_CONFIG
     from calibrate.simulator import UCSProblem
     from calibrate.sweep import Range, Sweeper, design, member_bytes

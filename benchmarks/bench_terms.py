@@ -72,9 +72,9 @@ class Variant:
         import jax
 
         import bench_contact_stage as bcs
-        from bpmjax import engine
-        from bpmjax.build import build_model, make_params
-        from bpmjax.contact_stage import make_contact_params, make_wall_params
+        from bpmjax.core import engine
+        from bpmjax.core.build import build_model, make_params
+        from bpmjax.contacts.stage import make_contact_params, make_wall_params
 
         self.term, self.name, self.steps, self.n = term, name, steps, len(r)
         model = build_model(x, r, pairs, precision="float32", breakage="hard", max_speed=2 * SPEED, **switches)

@@ -68,7 +68,7 @@ def _float(v):
 
 def cases(full_sweep: bool) -> list[tuple[str, str, dict]]:
     """(group, label, overrides) in run order; the default run first."""
-    from bpmjax.ucs import UCS_SCHEMA
+    from bpmjax.scenes.ucs import UCS_SCHEMA
 
     out = [("default", "default (0.1 m/s, dt_safety 0.5)", {})]
     if not full_sweep:
@@ -94,7 +94,7 @@ def warm_up(setup) -> float:
     """Compile the runner's chunk (curve_every steps) for this model; seconds taken."""
     import jax
 
-    from bpmjax import engine
+    from bpmjax.core import engine
 
     t0 = time.perf_counter()
     s, _ = engine.advance(setup.model, setup.params, setup.state, setup.config["simulation"]["curve_every"])
@@ -103,7 +103,7 @@ def warm_up(setup) -> float:
 
 
 def run_case(group: str, label: str, overrides: dict) -> dict:
-    from bpmjax.ucs import build_ucs, load_config, run_ucs
+    from bpmjax.scenes.ucs import build_ucs, load_config, run_ucs
 
     cfg = load_config(overrides=overrides)
     t0 = time.perf_counter()
@@ -155,10 +155,11 @@ def paper(default_row: dict, chunk_steps: int, repeats: int, full: bool) -> dict
     """The paper-size specimen: build, time ``chunk_steps`` steps (median of ``repeats``), extrapolate."""
     import jax
 
-    from bpmjax import engine, runner
-    from bpmjax.errors import describe
-    from bpmjax.model import ERR_NEIGHBOUR_OVERFLOW
-    from bpmjax.ucs import PAPER_PRESET, UCS_SCHEMA, build_ucs, load_config, run_ucs
+    from bpmjax.core import engine
+    from bpmjax.host import runner
+    from bpmjax.core.errors import describe
+    from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
+    from bpmjax.scenes.ucs import PAPER_PRESET, UCS_SCHEMA, build_ucs, load_config, run_ucs
 
     cfg = load_config(overrides=PAPER_PRESET)
     t0 = time.perf_counter()

@@ -48,12 +48,14 @@ sys.path.insert(0, HERE)
 sys.path.insert(0, os.path.join(HERE, "..", "tests"))
 
 from _machine import machine_info  # noqa: E402
-from bpmjax import contact_stage, engine, runner  # noqa: E402
-from bpmjax.bonding import bond_pairs  # noqa: E402
-from bpmjax.build import build_model, make_params  # noqa: E402
-from bpmjax.contact_stage import make_contact_params, make_wall_params  # noqa: E402
-from bpmjax.errors import SimulationError  # noqa: E402
-from bpmjax.timestep import TimeStepError, choose_time_step, critical_time_step  # noqa: E402
+from bpmjax.contacts import stage as contact_stage  # noqa: E402
+from bpmjax.core import engine
+from bpmjax.host import runner
+from bpmjax.packing.bonding import bond_pairs  # noqa: E402
+from bpmjax.core.build import build_model, make_params  # noqa: E402
+from bpmjax.contacts.stage import make_contact_params, make_wall_params  # noqa: E402
+from bpmjax.core.errors import SimulationError  # noqa: E402
+from bpmjax.core.timestep import TimeStepError, choose_time_step, critical_time_step  # noqa: E402
 from helpers import jittered_block  # noqa: E402
 
 init = jax.jit(engine.init)
@@ -131,7 +133,7 @@ def case_float32(steps, chunk, ucs_steps):
            "position_difference_m": float(np.max(np.abs(np.asarray(r32.state.position, float) - np.asarray(r64.state.position)))),
            "wall_s": time.perf_counter() - t0}
     # the calibration's default UCS job in both precisions (hard breakage, 0.4 m/s)
-    from bpmjax.ucs import build_ucs, load_config, run_ucs
+    from bpmjax.scenes.ucs import build_ucs, load_config, run_ucs
 
     ucs = {}
     path = os.path.join(HERE, "..", "calibrate", "data", "default.toml")
@@ -236,7 +238,7 @@ def case_impact(steps, chunk, speeds):
 
 
 def case_ucs(tiny, control=False):
-    from bpmjax.ucs import QS_WARN, UCS_SCHEMA, build_ucs, load_config, run_ucs
+    from bpmjax.scenes.ucs import QS_WARN, UCS_SCHEMA, build_ucs, load_config, run_ucs
 
     base = UCS_SCHEMA["platens"]["speed"][1]
     out, curves = {}, {}

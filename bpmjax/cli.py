@@ -20,16 +20,16 @@ def _enable_precision(precision: str):
 
 def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
     """Run a scene file and write DIR/run.h5, DIR/run.xdmf, DIR/summary.json. Returns the summary."""
-    from .scene import parse_scene
+    from bpmjax.io.scene import parse_scene
 
     scene = parse_scene(scene_path)
     _enable_precision(scene.simulation["precision"])
-    from .scene import build_scene
-    from . import runner
-    from .errors import SimulationError
-    from .output import RunWriter
-    from .engine import energies
-    from . import beams
+    from bpmjax.io.scene import build_scene
+    from bpmjax.host import runner
+    from bpmjax.core.errors import SimulationError
+    from bpmjax.io.output import RunWriter
+    from bpmjax.core.engine import energies
+    from bpmjax.core import beams
 
     t0 = time.perf_counter()
     model, params, state, info = build_scene(scene)
@@ -97,7 +97,7 @@ def _cmd_run(args) -> int:
 def _cmd_ucs(args) -> int:
     import warnings
 
-    from .ucs import PAPER_PRESET, build_ucs, load_config, run_ucs
+    from bpmjax.scenes.ucs import PAPER_PRESET, build_ucs, load_config, run_ucs
 
     overrides = PAPER_PRESET if args.paper else None
     cfg = load_config(args.config, overrides=overrides)
@@ -108,7 +108,7 @@ def _cmd_ucs(args) -> int:
         f"specimen {setup.diameter * 1e3:.1f} mm x {setup.height * 1e3:.1f} mm, platen speed {setup.speed:g} m/s, "
         f"dt = {float(setup.params.dt):.3g} s, {cfg['simulation']['precision']}"
     )
-    from .ucs import QuasiStaticError
+    from bpmjax.scenes.ucs import QuasiStaticError
 
     failed = None
     with warnings.catch_warnings(record=True) as caught:
@@ -174,7 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     u.set_defaults(func=_cmd_ucs)
     try:
-        from .packing.cli import add_parser as add_pack
+        from bpmjax.packing.cli import add_parser as add_pack
     except ImportError:  # packer not installed in this build
         add_pack = None
     if add_pack is not None:
@@ -183,10 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from .errors import SimulationError
-    from .packing.specimen import SpecimenError
-    from .scene import SceneError
-    from .timestep import TimeStepError
+    from bpmjax.core.errors import SimulationError
+    from bpmjax.packing.specimen import SpecimenError
+    from bpmjax.io.scene import SceneError
+    from bpmjax.core.timestep import TimeStepError
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -17,7 +17,7 @@ DEFAULT_SWEEP = os.path.join(os.path.dirname(__file__), "data", "sweep.toml")
 def _cmd_fit(args) -> int:
     import jax
 
-    from bpmjax.ucs import load_config
+    from bpmjax.scenes.ucs import load_config
 
     from . import targets as tg
     from .fit import FitOptions, Fitter
@@ -35,7 +35,7 @@ def _cmd_fit(args) -> int:
         print(f"bpmjax-calibrate: warning: {w}", file=sys.stderr)
     for w in getattr(targets, "warnings", ()) or ():
         print(f"bpmjax-calibrate: note: {w}", file=sys.stderr)
-    from bpmjax.ucs import load_specimen
+    from bpmjax.scenes.ucs import load_specimen
 
     specimen = load_specimen(cfg, args.specimen)
     fit = [k for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
@@ -63,7 +63,7 @@ def _cmd_sweep(args) -> int:
     import jax
     import numpy as np
 
-    from bpmjax.ucs import load_config
+    from bpmjax.scenes.ucs import load_config
 
     from .sweep import read_sweep_file, run_sweep_file
 
@@ -149,7 +149,7 @@ def _cmd_rocks(args) -> int:
 
 def main(argv=None) -> int:
     from bpmjax.packing.specimen import SpecimenError
-    from bpmjax.scene import SceneError
+    from bpmjax.io.scene import SceneError
 
     from .targets import TargetError
 

@@ -48,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bpmjax.ucs import build_ucs, config_toml, load_config, run_ucs
+from bpmjax.scenes.ucs import build_ucs, config_toml, load_config, run_ucs
 
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
 
@@ -113,7 +113,7 @@ class Fitter:
     """Holds the problem, the targets and the optimiser; ``run`` does the three stages."""
 
     def __init__(self, targets, curve=None, config=None, specimen=None, options: FitOptions | None = None, log=print):
-        from bpmjax.metrics import ucs_metrics
+        from bpmjax.scenes.metrics import ucs_metrics
 
         self.options = options or FitOptions()
         self.targets = targets
@@ -224,7 +224,7 @@ class Fitter:
     # ------------------------------------------------------------ stage 2: scales
     def scale_targets(self):
         """E (GPa) and UCS (MPa) to match by the closed-form scalings: the targets', else the curve's."""
-        from bpmjax.metrics import ucs_metrics
+        from bpmjax.scenes.metrics import ucs_metrics
 
         young, ucs = self.targets.young_gpa, self.targets.ucs_mpa
         if self.curve is not None and (young is None or ucs is None):

@@ -21,8 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bpmjax import engine
-from bpmjax.ucs import radial_strain
+from bpmjax.core import engine
+from bpmjax.scenes.ucs import radial_strain
 
 FITTABLE = ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
 # default bounds of each parameter (SI): the transform keeps the fit inside them

@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bpmjax.model import ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.model import ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
 
 from .simulator import UCSProblem
 
@@ -340,8 +340,8 @@ class Sweeper:
     # -- host post-processing of one member
     def member_result(self, values: dict, raw: dict, i: int) -> dict:
         """Curves on the common grid and metrics of member ``i`` of a chunk's ``raw`` output."""
-        from bpmjax.errors import describe
-        from bpmjax.ucs import summarize
+        from bpmjax.core.errors import describe
+        from bpmjax.scenes.ucs import summarize
 
         v = {k: float(np.asarray(values[k])[i]) for k in self.names}
         strain = np.asarray(self.problem.strain_grid(v), float)
@@ -373,7 +373,7 @@ class Sweeper:
 def _stop_index(curve: dict, stop_fraction: float) -> int:
     """Last curve index a UCS run (``bpmjax.ucs.run_ucs``) would record: the first point with broken
     beams and stress below ``stop_fraction`` x the peak so far, or the end (at least index 2)."""
-    from bpmjax.ucs import softened
+    from bpmjax.scenes.ucs import softened
 
     sig = curve["axial_stress_MPa"]
     stop = np.nonzero(softened(sig, curve["broken_beams"], np.maximum.accumulate(sig), stop_fraction))[0]
@@ -497,7 +497,7 @@ class SweepFile:
 
 def read_sweep_file(path: str, text: str | None = None) -> SweepFile:
     """Read and check a sweep file; errors name the file, the table and the key (SceneError)."""
-    from bpmjax.scene import SceneError, read_toml, validate_section
+    from bpmjax.io.scene import SceneError, read_toml, validate_section
 
     text, data = read_toml(path, text)
     for section in data:
@@ -605,8 +605,8 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
     kept and never rerun, the rest run in chunks.  One of another sweep file is refused
     unless ``overwrite``.
     """
-    from bpmjax.scene import SceneError
-    from bpmjax.ucs import build_ucs, config_toml, load_config, load_specimen
+    from bpmjax.io.scene import SceneError
+    from bpmjax.scenes.ucs import build_ucs, config_toml, load_config, load_specimen
 
     from .cli import DEFAULT_CONFIG
 

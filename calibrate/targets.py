@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bpmjax.metrics import ucs_metrics
+from bpmjax.scenes.metrics import ucs_metrics
 
 __all__ = [
     "TargetError",

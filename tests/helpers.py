@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from bpmjax.bonding import bond_pairs
+from bpmjax.packing.bonding import bond_pairs
 
 
 def chain(n_beams: int, spacing: float, direction=(1.0, 2.0, 3.0)):

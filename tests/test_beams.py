@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bpmjax import beams, engine
-from bpmjax import quaternion as quat
-from bpmjax.build import Group, build_model, make_params
+from bpmjax.core import beams, engine
+from bpmjax.core import quaternion as quat
+from bpmjax.core.build import Group, build_model, make_params
 from helpers import chain, jittered_block, perpendicular
 
 E, NU, BETA, RHO = 1.0e10, 0.25, 1.0 / 6.0, 2650.0
@@ -128,7 +128,7 @@ def test_cantilever_tip_load(cantilever):
     groups = [Group("root", [0], fixed=True), Group("tip", [len(x) - 1], force=(P * load_dir).tolist())]
     model = build_model(x, r, pairs, groups=groups, breakage="off", local_damping=True)
     params = make_params(model.spec, groups, damping_local=0.7, dt=1.0)
-    from bpmjax.timestep import choose_time_step
+    from bpmjax.core.timestep import choose_time_step
 
     dt, _ = choose_time_step(model, params, engine.init(model, params, x), "auto", 0.9)
     params = params._replace(dt=jnp.asarray(dt))
@@ -151,7 +151,7 @@ def test_cantilever_torsion(cantilever):
     groups = [Group("root", [0], fixed=True), Group("tip", [len(x) - 1], torque=(T * d).tolist())]
     model = build_model(x, r, pairs, groups=groups, breakage="off", local_damping=True)
     params = make_params(model.spec, groups, damping_local=0.7, dt=1.0)
-    from bpmjax.timestep import choose_time_step
+    from bpmjax.core.timestep import choose_time_step
 
     dt, _ = choose_time_step(model, params, engine.init(model, params, x), "auto", 0.9)
     params = params._replace(dt=jnp.asarray(dt))
@@ -177,7 +177,7 @@ def test_energy_conservation_converges_as_dt_squared(precision):
     params = make_params(model.spec, dt=1.0)
     rng = np.random.default_rng(5)
     s0 = engine.init(model, params, x, velocity=rng.normal(size=x.shape) * 0.1, angular_velocity=rng.normal(size=x.shape) * 100.0)
-    from bpmjax.timestep import critical_time_step
+    from bpmjax.core.timestep import critical_time_step
 
     crit = critical_time_step(model, params, s0)["critical"]
     t_end = 400 * crit

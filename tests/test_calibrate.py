@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bpmjax.packing.specimen import pack
-from bpmjax.ucs import load_config
+from bpmjax.scenes.ucs import load_config
 from calibrate.cli import DEFAULT_CONFIG
 from calibrate.fit import FitOptions, Fitter
 from calibrate.simulator import to_physical, to_unconstrained
@@ -135,7 +135,7 @@ def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     truth = dict(base.values)
     lab = base.hard_run(truth).curve
     curve = LabCurve(axial_strain=np.asarray(lab["axial_strain"]), axial_stress_mpa=np.asarray(lab["axial_stress_MPa"]))
-    from bpmjax.metrics import ucs_metrics
+    from bpmjax.scenes.metrics import ucs_metrics
 
     m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
     targets = SummaryTargets(young_gpa=m["young_tangent"] / 1e3, ucs_mpa=m["ucs"], tolerance={"young_gpa": 0.02, "ucs_mpa": 0.03})

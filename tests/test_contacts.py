@@ -13,11 +13,12 @@ import jax
 import numpy as np
 import pytest
 
-from bpmjax import engine, runner
-from bpmjax.build import Group, build_model, make_params
-from bpmjax.contact_stage import critical_time_step, make_contact_params, make_wall_params
+from bpmjax.core import engine
+from bpmjax.host import runner
+from bpmjax.core.build import Group, build_model, make_params
+from bpmjax.contacts.stage import critical_time_step, make_contact_params, make_wall_params
 from bpmjax.contacts.hertz import effective_moduli
-from bpmjax.model import ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
 
 # engine.init evaluated eagerly dispatches the neighbour build op by op (seconds);
 # jitted it compiles once per model.

@@ -4,9 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bpmjax import engine
-from bpmjax.build import Group, build_model, make_params
-from bpmjax.timestep import TimeStepError, choose_time_step, critical_time_step
+from bpmjax.core import engine
+from bpmjax.core.build import Group, build_model, make_params
+from bpmjax.core.timestep import TimeStepError, choose_time_step, critical_time_step
 from helpers import chain, perpendicular
 
 L0 = 1e-3
@@ -242,7 +242,7 @@ def test_a_scene_compiles_only_the_physics_it_declares():
     pg = make_params(grav.spec, gravity=(0.0, 0.0, -9.81))
     _, n_grav = _primitives(grav, pg, engine.init(grav, pg, x))
     assert n_grav > n_plain
-    from bpmjax.contact_stage import make_contact_params
+    from bpmjax.contacts.stage import make_contact_params
 
     cont = build_model(x, r, pairs, breakage="off", contacts=True)
     pc = make_params(cont.spec, contact=make_contact_params(cont.spec, 1e9, 0.25, 0.5, 0.5))

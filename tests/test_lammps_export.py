@@ -21,7 +21,7 @@ HAVE_LMP = os.path.exists(LMP)
 
 
 def _block(n=4, spacing=2.4e-3, seed=0):
-    from bpmjax.bonding import bond_pairs
+    from bpmjax.packing.bonding import bond_pairs
 
     rng = np.random.default_rng(seed)
     g = np.arange(n) * spacing
@@ -71,8 +71,8 @@ def test_stiffness_closed_form_one_beam():
 
 def test_stiffness_matches_bpmjax_beam_energy():
     """Each LAMMPS term 1/2 k q^2 equals bpmjax's beam energy for the matching small deformation."""
-    from bpmjax import beams
-    from bpmjax.build import build_model, make_params
+    from bpmjax.core import beams
+    from bpmjax.core.build import build_model, make_params
 
     L, E, nu, beta = 2.4e-3, 7.3e12, 0.25, 1.0 / 6.0
     x = np.array([[0.0, 0.0, 0.0], [L, 0.0, 0.0]])

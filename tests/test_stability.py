@@ -12,15 +12,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from bpmjax import contact_stage, engine, runner
-from bpmjax.bonding import bond_pairs
-from bpmjax.build import Group, build_model, check_overlaps, make_params
+from bpmjax.contacts import stage as contact_stage
+from bpmjax.core import engine
+from bpmjax.host import runner
+from bpmjax.packing.bonding import bond_pairs
+from bpmjax.core.build import Group, build_model, check_overlaps, make_params
 from bpmjax.cli import main
-from bpmjax.contact_stage import make_contact_params, make_wall_params
-from bpmjax.errors import SimulationError
-from bpmjax.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN
-from bpmjax.scene import SceneError, build_scene, parse_scene
-from bpmjax.timestep import TimeStepError, choose_time_step, critical_time_step
+from bpmjax.contacts.stage import make_contact_params, make_wall_params
+from bpmjax.core.errors import SimulationError
+from bpmjax.core.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN
+from bpmjax.io.scene import SceneError, build_scene, parse_scene
+from bpmjax.core.timestep import TimeStepError, choose_time_step, critical_time_step
 from helpers import jittered_block
 
 init = jax.jit(engine.init)
@@ -237,7 +239,7 @@ youngs_modulus = 1.0e10
 
 def test_touching_jittered_and_packed_specimens_are_accepted():
     from bpmjax.packing.specimen import read_specimen
-    from bpmjax.ucs import DEFAULT_SPECIMEN
+    from bpmjax.scenes.ucs import DEFAULT_SPECIMEN
 
     x, r, _ = jittered_block(4)  # overlaps up to 10 % of the spacing
     check_overlaps(x, r)
@@ -310,7 +312,7 @@ def test_flyrock_leaves_the_neighbour_grid_and_comes_back():
 def test_ucs_at_ten_times_the_default_speed_fails_the_quasi_static_check(tmp_path, capsys):
     """The shipped UCS scene at 1 m/s (default 0.1): `bpmjax ucs` exits with code 4 and says why; the
     outputs are written with the status 'not quasi-static'."""
-    from bpmjax.ucs import QS_WARN, UCS_SCHEMA
+    from bpmjax.scenes.ucs import QS_WARN, UCS_SCHEMA
 
     speed = 10 * UCS_SCHEMA["platens"]["speed"][1]
     cfg = tmp_path / "fast.toml"
@@ -412,7 +414,7 @@ def chain_scene():
 def test_detector_stops_with_step_quantity_cause_and_keeps_the_output(chain_scene, tmp_path, monkeypatch, name):
     """As the NaN case, through runner.run and the writer the commands use.  The energy check is per
     step (step 21), the domain is checked at the chunk's end (step 30)."""
-    from bpmjax.output import RunWriter
+    from bpmjax.io.output import RunWriter
 
     fault, quantity, words = FAULTS[name]
     model, params, state, info = chain_scene

@@ -10,11 +10,11 @@ import jax
 import numpy as np
 import pytest
 
-from bpmjax.model import ERR_NAN
-from bpmjax.ucs import build_ucs, load_config, load_specimen
+from bpmjax.core.model import ERR_NAN
+from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
 from calibrate.simulator import UCSProblem
 from calibrate.sweep import Range, Sweeper, design, read_sweep_file, run_members, run_sweep_file
-from bpmjax.scene import SceneError
+from bpmjax.io.scene import SceneError
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # a small, fast UCS test (242 spheres, float64; at 84 spheres the platens carry 2 MPa through a few contacts
@@ -99,7 +99,7 @@ def test_sharded_on_four_host_devices_equals_single_device(setup, batched, tmp_p
         import jax, numpy as np
         jax.config.update("jax_enable_x64", True)
         assert len(jax.devices()) == 4, jax.devices()
-        from bpmjax.ucs import build_ucs, load_config, load_specimen
+        from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
         from calibrate.sweep import sweep
         cfg = load_config({str(setup[1] / 'ucs.toml')!r})
         spec = load_specimen(cfg)
@@ -231,7 +231,7 @@ def test_two_processes_equal_single_process(setup, batched, tmp_path):
         jax.distributed.initialize(coordinator_address="127.0.0.1:{port}", num_processes=2, process_id=pid)
         jax.config.update("jax_enable_x64", True)
         assert jax.process_count() == 2 and len(jax.devices()) == 4
-        from bpmjax.ucs import build_ucs, load_config, load_specimen
+        from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
         from calibrate.sweep import sweep
         cfg = load_config({str(setup[1] / 'ucs.toml')!r})
         members = {json.dumps({k: v.tolist() for k, v in MEMBERS.items()})}

@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from bpmjax.metrics import ucs_metrics
+from bpmjax.scenes.metrics import ucs_metrics
 from calibrate.targets import (
     DEFAULT_TOLERANCE,
     MIN_POINTS,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bpmjax.packing.specimen import pack, read_specimen
-from bpmjax.ucs import DEFAULT_SPECIMEN, build_ucs, load_config, load_specimen, run_ucs
+from bpmjax.scenes.ucs import DEFAULT_SPECIMEN, build_ucs, load_config, load_specimen, run_ucs
 
 FAST = {
     "platens": {"speed": 0.4},
@@ -96,8 +96,8 @@ def test_elastic_modulus_equals_a_static_solve(specimen):
     """No breakage: E from the loading curve equals the slope between two damped relaxations."""
     import jax.numpy as jnp
 
-    from bpmjax import engine
-    from bpmjax.ucs import platen_stresses
+    from bpmjax.core import engine
+    from bpmjax.scenes.ucs import platen_stresses
 
     over = merge(FAST, {"beams": {"breakage": "off"}, "loading": {"strain_limit": 0.003}, "platens": {"speed": 0.1}})
     cfg = load_config(overrides=over)

@@ -38,7 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..safemath import safe_divide, safe_norm, safe_sqrt
+from bpmjax.core.safemath import safe_divide, safe_norm, safe_sqrt
 
 _SQRT_5_6 = math.sqrt(5.0 / 6.0)
 

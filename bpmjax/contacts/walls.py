@@ -16,7 +16,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .hertz import ContactParams, effective_moduli, hertz_mindlin_law
+from bpmjax.contacts.hertz import ContactParams, effective_moduli, hertz_mindlin_law
 
 
 class WallParams(NamedTuple):

@@ -1,8 +1,8 @@
 """Specimen generation: seed expansion packing, boundaries, bonding, specimen files."""
 from .sdf import (SDF, Box, Column, Cylinder, Difference, Intersection, Layered, borehole,
                   layer_index, make_boundary)
-from .sem import SEMPacking, sem_pack, tangent_centres, wall_tangent_centres
-from .specimen import Specimen, SpecimenError, pack, read_specimen, write_specimen
+from bpmjax.packing.sem import SEMPacking, sem_pack, tangent_centres, wall_tangent_centres
+from bpmjax.packing.specimen import Specimen, SpecimenError, pack, read_specimen, write_specimen
 
 __all__ = [
     "SDF", "Box", "Column", "Cylinder", "Difference", "Intersection", "Layered", "borehole",

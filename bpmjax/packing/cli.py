@@ -10,8 +10,8 @@ import sys
 import time
 from pathlib import Path
 
-from .sdf import SHAPES
-from .specimen import DEFAULT_R_MAX, DEFAULT_R_MIN, pack, write_specimen
+from bpmjax.packing.sdf import SHAPES
+from bpmjax.packing.specimen import DEFAULT_R_MAX, DEFAULT_R_MIN, pack, write_specimen
 
 
 def _positive(text: str) -> float:

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from .sdf import SDF
+from bpmjax.packing.sdf import SDF
 
 #: overlap allowed between spheres, as a fraction of r_max: round-off of the tangency solves only
 OVERLAP_RTOL = 1e-9

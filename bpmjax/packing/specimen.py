@@ -19,9 +19,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from ..bonding import bond_pairs, coordination_number
-from .sdf import SDF, make_boundary
-from .sem import sem_pack
+from bpmjax.packing.bonding import bond_pairs, coordination_number
+from bpmjax.packing.sdf import SDF, make_boundary
+from bpmjax.packing.sem import sem_pack
 
 DATASETS = ("positions", "radii", "layer", "beam_pairs")
 REQUIRED_ATTRS = ("generator", "parameters", "seed", "bpmjax_version")

@@ -16,9 +16,10 @@ import math
 import jax
 import jax.numpy as jnp
 
-from . import beams, contact_stage
-from . import quaternion as quat
-from .model import ERR_NAN, Measure, State
+from bpmjax.core import beams
+from bpmjax.contacts import stage as contact_stage
+from bpmjax.core import quaternion as quat
+from bpmjax.core.model import ERR_NAN, Measure, State
 
 
 # ---------------------------------------------------------------- particle constants

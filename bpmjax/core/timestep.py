@@ -16,8 +16,8 @@ import jax
 import jax.numpy as jnp
 from scipy.sparse.linalg import LinearOperator, eigsh
 
-from . import beams
-from .engine import particle_mass
+from bpmjax.core import beams
+from bpmjax.core.engine import particle_mass
 
 
 class TimeStepError(ValueError):
@@ -111,7 +111,7 @@ def critical_time_step(model, params, state) -> dict:
     """Critical steps by mechanism (s): {'beams': ..., 'contacts': ..., 'critical': min},
     each including the reduction by damping."""
     raw = {"beams": beam_critical_time_step(model, params, state)}
-    from . import contact_stage  # contacts add their own limit when the spec has them
+    from bpmjax.contacts import stage as contact_stage  # contacts add their own limit when the spec has them
 
     c = contact_stage.critical_time_step(model, params, state)
     if c is not None:

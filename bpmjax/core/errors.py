@@ -1,7 +1,7 @@
 """Error codes raised once, at the boundary, with a message that says what to change."""
 from __future__ import annotations
 
-from .model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
 
 
 class SimulationError(RuntimeError):

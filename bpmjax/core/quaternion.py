@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .safemath import safe_norm
+from bpmjax.core.safemath import safe_norm
 
 
 def multiply(p, q):

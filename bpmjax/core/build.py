@@ -10,7 +10,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
-from .model import Model, Params, Spec, Topology, material_array
+from bpmjax.core.model import Model, Params, Spec, Topology, material_array
 
 
 @dataclasses.dataclass
@@ -258,8 +258,8 @@ def build_model(
     external = any(g.force is not None or g.torque is not None for g in groups)
     spec_options.setdefault("external_loads", external)
     if contacts or spec_options.get("n_walls", 0):
-        from .contact_stage import ContactSpec
-        from .contacts.neighbours import allocate
+        from bpmjax.contacts.stage import ContactSpec
+        from bpmjax.contacts.neighbours import allocate
 
         nspec = None
         if contacts:

@@ -26,7 +26,7 @@ import os
 import h5py
 import numpy as np
 
-from . import __version__
+from bpmjax import __version__
 
 
 class RunWriter:

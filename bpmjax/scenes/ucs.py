@@ -47,10 +47,10 @@ from typing import Any
 
 import numpy as np
 
-from .scene import SCHEMA, SceneError, _REQUIRED, read_toml, validate_section
+from bpmjax.io.scene import SCHEMA, SceneError, _REQUIRED, read_toml, validate_section
 
 QS_WARN = 0.05
-DEFAULT_SPECIMEN = os.path.join(os.path.dirname(__file__), "data", "ucs_default.h5")
+DEFAULT_SPECIMEN = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "ucs_default.h5")
 
 UCS_SCHEMA = {
     "specimen": {
@@ -162,7 +162,7 @@ def default_specimen_settings() -> dict:
 
 def load_specimen(cfg: UCSConfig, specimen_path: str | None = None, progress: bool = False):
     """The Specimen to test: ``specimen_path``, [specimen] file, or packed from [specimen]."""
-    from .packing.specimen import pack, read_specimen
+    from bpmjax.packing.specimen import pack, read_specimen
 
     path = specimen_path or cfg["specimen"]["file"]
     sp = cfg["specimen"]
@@ -215,11 +215,11 @@ def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, p
     """Place platens on a specimen and build everything the run needs (SI units)."""
     import jax.numpy as jnp
 
-    from . import engine
-    from .build import build_model, make_params
-    from .contact_stage import make_contact_params, make_wall_params
-    from .scene import contact_options
-    from .timestep import TimeStepError, choose_time_step
+    from bpmjax.core import engine
+    from bpmjax.core.build import build_model, make_params
+    from bpmjax.contacts.stage import make_contact_params, make_wall_params
+    from bpmjax.io.scene import contact_options
+    from bpmjax.core.timestep import TimeStepError, choose_time_step
 
     spec_ = specimen if specimen is not None else load_specimen(cfg, specimen_path, progress)
     x = np.asarray(spec_.positions, np.float64)
@@ -309,7 +309,7 @@ class UCSResult:
 
 def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> dict:
     """summary.json content from a curve (metrics in MPa / GPa, labelled)."""
-    from .metrics import CI_FRACTION, ucs_metrics
+    from bpmjax.scenes.metrics import CI_FRACTION, ucs_metrics
 
     m = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"])
     k = int(np.argmax(curve["axial_stress_MPa"]))
@@ -369,8 +369,8 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     """
     if quasi_static not in ("warn", "raise", "ignore"):
         raise ValueError(f'quasi_static must be "warn", "raise" or "ignore", got {quasi_static!r}')
-    from . import runner
-    from .engine import energies
+    from bpmjax.host import runner
+    from bpmjax.core.engine import energies
 
     cfg = setup.config
     sim, ld = cfg["simulation"], cfg["loading"]
@@ -383,7 +383,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     peak = [0.0, 0.0]  # stress, strain
     writer = None
     if out_dir is not None and write_h5:
-        from .output import RunWriter
+        from bpmjax.io.output import RunWriter
 
         writer = RunWriter(out_dir, setup.model, cfg.text or config_toml(cfg), wall_names=["bottom", "top"])
 

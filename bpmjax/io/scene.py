@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from .bonding import bond_pairs
-from .build import Group, build_model, initial_velocities, make_params
-from .model import BREAKAGE_MODES
+from bpmjax.packing.bonding import bond_pairs
+from bpmjax.core.build import Group, build_model, initial_velocities, make_params
+from bpmjax.core.model import BREAKAGE_MODES
 
 
 class SceneError(ValueError):
@@ -266,7 +266,7 @@ def parse_scene(path: str | os.PathLike, text: str | None = None) -> Scene:
 def _load_particles(scene: Scene):
     p, path = scene.particles, scene.path
     if p["file"] is not None:
-        from .packing.specimen import read_specimen
+        from bpmjax.packing.specimen import read_specimen
 
         spec = read_specimen(p["file"])
         return np.asarray(spec.positions), np.asarray(spec.radii), np.asarray(spec.layer), np.asarray(spec.beam_pairs)
@@ -303,8 +303,8 @@ def contact_options(contacts: dict | None) -> dict:
 
 def build_scene(scene: Scene):
     """(model, params, state, info) from a validated scene; ``info`` holds dt choice and group names."""
-    from . import engine
-    from .timestep import TimeStepError, choose_time_step
+    from bpmjax.core import engine
+    from bpmjax.core.timestep import TimeStepError, choose_time_step
 
     x, r, mat, file_pairs = _load_particles(scene)
     bm, sim, path = scene.beams, scene.simulation, scene.path
@@ -363,7 +363,7 @@ def build_scene(scene: Scene):
         if bm["weibull_modulus"] is not None:
             kw["weibull_modulus"] = bm["weibull_modulus"]
         if scene.contacts is not None:
-            from .contact_stage import make_contact_params, make_wall_params
+            from bpmjax.contacts.stage import make_contact_params, make_wall_params
 
             c = scene.contacts
             kw["contact"] = make_contact_params(model.spec, c["youngs_modulus"], c["poisson"], c["restitution"], c["friction"])

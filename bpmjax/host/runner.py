@@ -27,10 +27,11 @@ from typing import Callable
 import jax
 import numpy as np
 
-from . import contact_stage, engine
-from .contacts import neighbours
-from .errors import SimulationError, describe
-from .model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.contacts import stage as contact_stage
+from bpmjax.core import engine
+from bpmjax.contacts import neighbours
+from bpmjax.core.errors import SimulationError, describe
+from bpmjax.core.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
 
 # The measured energy of velocity Verlet is not its conserved (shadow) energy H~: a mode of
 # frequency w stepped at dt swings between H~ and H~ / (1 - c), c = (w dt / 2)^2.  So in a

@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .contacts import hertz, neighbours
-from .contacts.hertz import ContactParams
-from .contacts.walls import WallParams, wall_forces
-from .model import ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.contacts import hertz, neighbours
+from bpmjax.contacts.hertz import ContactParams
+from bpmjax.contacts.walls import WallParams, wall_forces
+from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
 
 
 @dataclasses.dataclass(frozen=True)

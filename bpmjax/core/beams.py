@@ -34,8 +34,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import quaternion as quat
-from .safemath import safe_norm, safe_sqrt
+from bpmjax.core import quaternion as quat
+from bpmjax.core.safemath import safe_norm, safe_sqrt
 
 
 class BeamKinematics(NamedTuple):
