@@ -47,7 +47,7 @@ def main(argv=None) -> int:
 
     from bpmjax.packing.specimen import pack
     from bpmjax.scenes.ucs import load_config, load_specimen
-    from calibrate.cli import DEFAULT_CONFIG
+    from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.fit import FitOptions, Fitter
     from calibrate.targets import SummaryTargets, rock_targets
 

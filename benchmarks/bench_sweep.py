@@ -43,7 +43,7 @@ def main(argv=None):
     import jax.numpy as jnp
 
     from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
-    from calibrate.cli import DEFAULT_CONFIG
+    from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.simulator import UCSProblem
     from calibrate.sweep import Range, Sweeper, design, member_bytes
 
@@ -63,7 +63,7 @@ def main(argv=None):
 
     # baseline: a Python loop of single (unbatched) jitted runs
     sw1 = Sweeper(setup, names, strain_end, n_points)
-    prob = UCSProblem(setup, sw1.n_points, sw1.curve_every)
+    prob = UCSProblem(setup, sw1.n_record, sw1.curve_every)
     single = jax.jit(prob.curve)
     t0 = time.perf_counter()
     jax.block_until_ready(single({k: table[k][0] for k in names}))
@@ -74,7 +74,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         out = jax.block_until_ready(single({k: jnp.asarray(table[k][i]) for k in names}))
         times.append(time.perf_counter() - t0)
-        single_stress.append(np.asarray(out["stress"], float))
+        single_stress.append(np.asarray(out["axial_stress_MPa"], float))
     loop_rate = 1.0 / statistics.median(times)
     steps = sw1.n_steps
     print(f"{n} spheres, {steps} steps per member ({args.precision}), {jax.devices()[0]}")
@@ -101,14 +101,14 @@ def main(argv=None):
             ts.append(time.perf_counter() - t0)
         med = statistics.median(ts)
         k = min(b, loop_members)
-        err = max(float(np.max(np.abs(raw["stress"][i] - single_stress[i])) / np.max(np.abs(single_stress[i])))
+        err = max(float(np.max(np.abs(raw["axial_stress_MPa"][i] - single_stress[i])) / np.max(np.abs(single_stress[i])))
                   for i in range(k))
         row = {
             "batch": b, "compile_s": compile_s, "chunk_s_median": med, "chunk_s_min": min(ts), "chunk_s_max": max(ts),
             "members_per_s": b / med, "speedup_vs_loop": (b / med) / loop_rate,
             "us_per_particle_step": med / (b * n * steps) * 1e6,
             "xla_temp_bytes_per_member": None if temp is None else temp / b,
-            "estimated_bytes_per_member": member_bytes(sw.setup, sw.n_points, sw.curve_every, False),
+            "estimated_bytes_per_member": member_bytes(sw.setup, sw.n_record, sw.curve_every, False),
             "max_rel_stress_diff_vs_single": err, "failed": int(np.sum(raw["status"] != 0)),
         }
         rows.append(row)

@@ -157,8 +157,7 @@ def paper(default_row: dict, chunk_steps: int, repeats: int, full: bool) -> dict
 
     from bpmjax.core import engine
     from bpmjax.host import runner
-    from bpmjax.core.errors import describe
-    from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
+    from bpmjax.core.errors import MAX_REALLOCATIONS, Error, describe
     from bpmjax.scenes.ucs import PAPER_PRESET, UCS_SCHEMA, build_ucs, load_config, run_ucs
 
     cfg = load_config(overrides=PAPER_PRESET)
@@ -172,13 +171,15 @@ def paper(default_row: dict, chunk_steps: int, repeats: int, full: bool) -> dict
 
     def chunk(model, state, steps):
         """``steps`` steps in runner-sized pieces, growing the contact list like the runner does."""
-        done = 0
+        done = grown = 0
         while done < steps:
             new, _ = engine.advance(model, params, state, every)
             code = int(new.error)  # a host sync per piece, as in the runner
-            if code == ERR_NEIGHBOUR_OVERFLOW:
+            if code == Error.NEIGHBOUR_OVERFLOW and grown < MAX_REALLOCATIONS:
                 model, state = runner.grow_contact_capacity(model, state, new.contact.neighbours)
+                grown += 1
                 continue
+            grown = 0
             if code:
                 raise RuntimeError(f"paper-size chunk failed: {describe(code)}")
             state = new

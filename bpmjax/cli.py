@@ -1,6 +1,9 @@
 """The ``bpmjax`` command: ``run`` a scene file, ``pack`` a specimen.
 
-Errors in the user's input end with one clear message and exit code 2, never a traceback.
+Exit codes: 0 done; 2 bad input (``InputError``, a missing or unwritable file: one line,
+never a traceback); 3 a run stopped by a detected fault (``SimulationError``); 4 a UCS test
+that is not quasi-static; 70 an internal error (a bug: the traceback, then one line asking
+for a report); 130 interrupted.
 """
 from __future__ import annotations
 
@@ -11,19 +14,23 @@ import sys
 import time
 
 
-def _enable_precision(precision: str):
+def _enable_x64():
+    """The command line, not the library, chooses JAX's global settings: 64-bit JAX, always.
+
+    float64 models need it; float32 models are built with precision "float32" and stay
+    float32 under it, so one setting serves both and is never flipped back.
+    """
     import jax
 
-    # the CLI, not the library, chooses JAX's global settings
-    jax.config.update("jax_enable_x64", precision == "float64")
+    jax.config.update("jax_enable_x64", True)
 
 
 def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
     """Run a scene file and write DIR/run.h5, DIR/run.xdmf, DIR/summary.json. Returns the summary."""
     from bpmjax.io.scene import parse_scene
 
+    _enable_x64()
     scene = parse_scene(scene_path)
-    _enable_precision(scene.simulation["precision"])
     from bpmjax.io.scene import build_scene
     from bpmjax.host import runner
     from bpmjax.core.errors import SimulationError
@@ -101,7 +108,6 @@ def _cmd_ucs(args) -> int:
 
     overrides = PAPER_PRESET if args.paper else None
     cfg = load_config(args.config, overrides=overrides)
-    _enable_precision(cfg["simulation"]["precision"])
     setup = build_ucs(cfg, specimen_path=args.specimen, progress=not args.quiet)
     print(
         f"UCS test: {setup.model.spec.n_particles} particles, {setup.n_beams} beams, "
@@ -146,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="run a scene file",
         description="Run a scene file (TOML, SI units) and write DIR/run.h5 (open DIR/run.xdmf in ParaView) and DIR/summary.json.",
     )
-    p.add_argument("scene", help="scene file (.toml); see README 'Scene files' for its keys")
+    p.add_argument("scene", help="scene file (.toml); its keys: docs/scene-files.md")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_run)
@@ -161,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
             "run.h5 and run.xdmf. With no options: the shipped default (979 spheres, 20 mm x 40 mm, a few minutes)."
         ),
     )
-    u.add_argument("--config", help="UCS config (TOML); every key optional, see README 'UCS scene'")
+    u.add_argument("--config", help="UCS config (TOML); every key optional, see docs/ucs.md")
     u.add_argument("--specimen", help="specimen HDF5 from 'bpmjax pack' (default: packed from [specimen], or the shipped one)")
     u.add_argument("--paper", action="store_true", help="the seed paper's size: 50 mm x 100 mm, about 21,400 spheres (hours)")
     u.add_argument("--out", required=True, help="output directory")
@@ -183,24 +189,33 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    from bpmjax.core.errors import SimulationError
-    from bpmjax.packing.specimen import SpecimenError
-    from bpmjax.io.scene import SceneError
-    from bpmjax.core.timestep import TimeStepError
+    from bpmjax.core.errors import (
+        EXIT_INPUT,
+        EXIT_INTERRUPTED,
+        EXIT_SIMULATION,
+        USER_OS_ERRORS,
+        InputError,
+        SimulationError,
+        report_internal_error,
+        user_error_text,
+    )
 
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _enable_x64()
         return int(args.func(args) or 0)
-    except (SceneError, SpecimenError, TimeStepError, FileNotFoundError) as e:
-        print(f"bpmjax: error: {e}", file=sys.stderr)
-        return 2
+    except (InputError, *USER_OS_ERRORS) as e:  # the user's input: one line, no traceback
+        print(f"bpmjax: error: {user_error_text(e)}", file=sys.stderr)
+        return EXIT_INPUT
     except SimulationError as e:
         print(f"bpmjax: run stopped: {e}; the frames written so far are in the output directory (status 'failed')", file=sys.stderr)
-        return 3
+        return EXIT_SIMULATION
     except KeyboardInterrupt:
         print("bpmjax: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception:  # anything else is a bug in bpmjax
+        return report_internal_error("bpmjax")
 
 
 if __name__ == "__main__":

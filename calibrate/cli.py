@@ -1,29 +1,32 @@
 """``bpmjax-calibrate`` (also ``python -m calibrate``): fit beam parameters to a lab UCS test.
 
-Errors in the user's input end with one clear message (file, line, what to change) and exit
-code 2, never a traceback.
+Errors in the user's input (``InputError``: file, line or key, and what to change; a missing or
+unwritable file) end with one line and exit code 2, never a traceback; a run stopped by a
+detected fault exits with 3; anything else is a bug: the traceback, one line asking for a
+report, exit code 70.
 """
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
-DEFAULT_CONFIG = os.path.join(os.path.dirname(__file__), "data", "default.toml")
-DEFAULT_ROCK = "lac_du_bonnet"
-DEFAULT_SWEEP = os.path.join(os.path.dirname(__file__), "data", "sweep.toml")
+from .defaults import DEFAULT_CONFIG, DEFAULT_ROCK, DEFAULT_SWEEP  # noqa: F401 (re-exported for scripts)
+
+
+def _enable_x64():
+    """64-bit JAX, always (the command, not the library, sets it; float32 configs stay float32)."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
 
 
 def _cmd_fit(args) -> int:
-    import jax
-
     from bpmjax.scenes.ucs import load_config
 
     from . import targets as tg
     from .fit import FitOptions, Fitter
 
     cfg = load_config(args.config or DEFAULT_CONFIG)
-    jax.config.update("jax_enable_x64", cfg["simulation"]["precision"] == "float64")
     curve = tg.read_lab_curve(args.curve) if args.curve else None
     if args.targets:
         targets = tg.read_targets(args.targets)
@@ -35,6 +38,10 @@ def _cmd_fit(args) -> int:
         print(f"bpmjax-calibrate: warning: {w}", file=sys.stderr)
     for w in getattr(targets, "warnings", ()) or ():
         print(f"bpmjax-calibrate: note: {w}", file=sys.stderr)
+    if curve is None and targets.peak_strain is None and not (targets.ucs_mpa and targets.young_gpa):
+        # the fit needs a strain to run the simulated test to (Fitter refuses it too, as a plain ValueError)
+        raise tg.TargetError(f"{args.targets or 'targets'}: [targets] needs peak_strain, or both young_gpa and "
+                             f"ucs_mpa (they set how far the simulated test is strained), or a lab curve (--curve)")
     from bpmjax.scenes.ucs import load_specimen
 
     specimen = load_specimen(cfg, args.specimen)
@@ -60,16 +67,19 @@ def _cmd_fit(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    import jax
     import numpy as np
 
+    from bpmjax.io.scene import SceneError
     from bpmjax.scenes.ucs import load_config
 
     from .sweep import read_sweep_file, run_sweep_file
 
     sf = read_sweep_file(args.config)
-    cfg = load_config(sf.options["config"] or DEFAULT_CONFIG)
-    jax.config.update("jax_enable_x64", cfg["simulation"]["precision"] == "float64")
+    cfg = load_config(sf.options["config"] or DEFAULT_CONFIG)  # its errors name the config file
+    if any(r.name == "weibull_modulus" for r in sf.ranges) and cfg["beams"]["weibull_modulus"] is None:
+        # the user's input, refused here with its file names (the Sweeper refuses it too, as a plain ValueError)
+        raise SceneError(f"{args.config}: [parameters.weibull_modulus]: the UCS config {cfg.path or 'default'} has "
+                         f"no disorder; set [beams] weibull_modulus there, or do not sweep weibull_modulus")
     res = run_sweep_file(args.config, args.out, overwrite=args.overwrite, progress=not args.quiet)
     ok = res.status == 0
     print(f"{'metric':<22} {'min':>10} {'median':>10} {'max':>10}   (sound members)")
@@ -104,7 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     f.add_argument("--curve", help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent)")
     f.add_argument("--targets", help="summary targets (TOML, [targets] young_gpa / poisson / ucs_mpa / peak_strain)")
-    f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); see --list-rocks")
+    f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
     f.add_argument("--fit", default="youngs_modulus,strain_threshold,angle_threshold,diameter_ratio",
@@ -148,21 +158,33 @@ def _cmd_rocks(args) -> int:
 
 
 def main(argv=None) -> int:
-    from bpmjax.packing.specimen import SpecimenError
-    from bpmjax.io.scene import SceneError
-
-    from .targets import TargetError
+    from bpmjax.core.errors import (
+        EXIT_INPUT,
+        EXIT_INTERRUPTED,
+        EXIT_SIMULATION,
+        USER_OS_ERRORS,
+        InputError,
+        SimulationError,
+        report_internal_error,
+        user_error_text,
+    )
 
     args = build_parser().parse_args(argv)
     try:
+        _enable_x64()
         return int(args.func(args) or 0)
-    except (TargetError, SceneError, SpecimenError, FileNotFoundError, ValueError) as e:
-        print(f"bpmjax-calibrate: error: {e}", file=sys.stderr)
-        return 2
+    except (InputError, *USER_OS_ERRORS) as e:  # TargetError, SceneError, SpecimenError, TimeStepError, paths
+        print(f"bpmjax-calibrate: error: {user_error_text(e)}", file=sys.stderr)
+        return EXIT_INPUT
+    except SimulationError as e:
+        print(f"bpmjax-calibrate: run stopped: {e}", file=sys.stderr)
+        return EXIT_SIMULATION
     except KeyboardInterrupt:
         hint = "rerun the same command" if getattr(args, "command", "") == "sweep" else "continue with --resume"
         print(f"bpmjax-calibrate: interrupted; {hint}", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except Exception:  # anything else is a bug in bpmjax
+        return report_internal_error("bpmjax-calibrate")
 
 
 if __name__ == "__main__":

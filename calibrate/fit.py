@@ -12,22 +12,28 @@ The fit runs in three stages, each using what the physics gives for free:
    tested): every stress scales with E_b, so E_b sets E.  Threshold scaling (exact for
    a linear quasi-static network): with both thresholds times k the curve up to failure
    becomes k sigma(eps/k), so k sets UCS.  Broyden's method in (log E_b, log k) on the
-   hard model, starting from that Jacobian, meets E and UCS in a few hard runs (measured:
-   default problem 6 runs, E -2.5 %, UCS +1.4 %, both inside the 3 % tolerance; 242-sphere test specimen 3 runs).
+   hard model, starting from that Jacobian, meets E and UCS in a few hard runs (the
+   Jacobian only has to learn how far pre-peak damage couples E to k).
 3. **Shape by gradients** (when the targets are not met yet, or a curve is given).
    Adam (optax, clipped) on the unconstrained thresholds (and optionally the Weibull
    modulus) through the UCS run, E_b kept at the best closed-form factor inside the loss
    (E target: E_b * E_t/E_sim; curve: the least-squares stress factor) and corrected by
    similarity after every hard check.  By default the run is the hard model forward with
    the soft model's derivative backward (straight-through, ``bpmjax.beams.effective_damage``):
-   the pure soft model peaked at 0.33 % strain where the hard re-run of the same parameters
-   peaked at 0.8 % (UCS 195 vs 224 MPa).  Known limit, measured: the backward pass through a
-   hard run past crack initiation is chaotic (default problem, d stress/d theta_th: at curve
-   point 30 of 60 AD had the wrong sign against a +-5 % finite difference, at point 45 the
-   right sign but 2.5 times its size; in one fit the 2nd and 3rd gradients were non-finite);
-   non-finite gradients are skipped, never applied.
+   the pure soft model's curve peaks at a much lower strain and stress than the hard re-run
+   of the same parameters, so a fit of it misses the truth.  Known limit: the backward pass through a hard run past crack initiation is
+   chaotic (AD and a finite difference of the same curve point can differ in sign or size,
+   and single gradients can be non-finite); non-finite gradients are skipped, never applied.
    Every ``check_every`` iterations the hard model is re-run (``bpmjax.ucs``); the fit stops
    when every target is within its tolerance there.
+
+Young's modulus is compared with its target as the target says (``SummaryTargets.young_kind``):
+the tangent at 50 % of the peak (``young_gpa`` of ``bpmjax.scenes.ucs.summarize``) or the secant
+0-50 % (``young_secant_gpa``), in the scaling stage, the tolerance checks, the loss and the report.
+
+The fit's evolving state is one value, :class:`FitState`: each stage takes it and returns the
+next one, and ``DIR/fit_state.npz`` holds it whole (``save_state`` / ``load_state``), so that
+``run(resume=True)`` continues at the stage and iteration it stopped at.
 
 The truth is the hard model: the final parameters are re-run with hard breakage
 and the report (``summary.json``) gives target, achieved and relative error from
@@ -41,14 +47,14 @@ import json
 import math
 import os
 import time
-from typing import Sequence
+from typing import Any, NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
 
-from bpmjax.scenes.ucs import build_ucs, config_toml, load_config, run_ucs
+from bpmjax.scenes.ucs import build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
 
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
 
@@ -93,10 +99,16 @@ def _weighted_slope(x, y, w):
 
 
 def soft_metrics(strain, stress, lateral):
-    """Differentiable UCS (MPa), E tangent at 50 % (MPa), nu and peak strain of a curve.
+    """Differentiable UCS (MPa), E tangent and secant at 50 % (MPa), nu and peak strain of a curve.
 
-    The same definitions as ``bpmjax.metrics`` with the hard peak and window replaced by a
-    softmax peak and a Gaussian window around 50 % of it (weights zero after the peak).
+    The same definitions as ``bpmjax.scenes.metrics`` with the hard peak and window replaced by a
+    softmax peak and a Gaussian window around 50 % of it (weights zero after the peak):
+    ``young`` is the tangent (the weighted least-squares slope over the window), ``young_secant``
+    the secant sigma_50 / eps_50 as the weighted mean of stress / strain over the same window
+    (points at zero strain weigh nothing).  On a curve through the origin that is straight near
+    50 % both are exact; where the curve bends, stress / strain varies slowly and smoothly
+    through the window, so its mean is close to the value at 50 %, and smooth in the parameters
+    where the hard definition (the first crossing of 50 %, interpolated) jumps between points.
     """
     top = jnp.max(stress)  # not stop_gradient: the loss must be the function its gradient is of
     k = jnp.argmax(stress)
@@ -105,12 +117,105 @@ def soft_metrics(strain, stress, lateral):
     peak_strain = jnp.sum(soft * strain)
     pre = (jnp.arange(stress.shape[0]) <= k).astype(stress.dtype)
     w = pre * jnp.exp(-(((stress / ucs) - 0.5) / 0.12) ** 2)
-    return {"ucs": ucs, "young": _weighted_slope(strain, stress, w), "poisson": -_weighted_slope(strain, lateral, w),
-            "peak_strain": peak_strain}
+    pos = strain > 0
+    ws = jnp.where(pos, w, 0.0)
+    secant = jnp.sum(ws * stress / jnp.where(pos, strain, 1.0)) / jnp.maximum(jnp.sum(ws), 1e-30)
+    return {"ucs": ucs, "young": _weighted_slope(strain, stress, w), "young_secant": secant,
+            "poisson": -_weighted_slope(strain, lateral, w), "peak_strain": peak_strain}
+
+
+#: the soft metric (``soft_metrics``) and the hard summary key (``bpmjax.scenes.ucs.summarize``) of
+#: each kind of Young's modulus target (``SummaryTargets.young_kind``)
+YOUNG_KEYS = {"tangent": ("young", "young_gpa"), "secant": ("young_secant", "young_secant_gpa")}
+
+#: the fit's stages in order; ``FitState.stage`` is the last one done
+STAGES = ("start", "poisson", "scales", "gradient")
+STATE_FILE = "fit_state.npz"
+
+
+class FitState(NamedTuple):
+    """Everything of a fit that changes while it runs; each stage maps one to the next.
+
+    values: the five physical parameters now (youngs_modulus Pa, strain_threshold,
+    angle_threshold rad, diameter_ratio, weibull_modulus).  reachable: metric -> [lo, hi] the
+    network can give (the Poisson stage's).  history: one row per gradient iteration (keys of
+    ``HISTORY_COLUMNS``, ``hard_*`` at the hard checks).  iteration: gradient iterations done.
+    simulations / forward_equivalents: the cost so far.  scale_history: one row per hard run of
+    the scaling stage.  bias: the soft metrics' corrections [E, UCS] to the hard run's (None until
+    the gradient stage sets them).  problem_values: the values the gradient problem is built at
+    (None until it is built; a resume rebuilds it there).  e_corr: the product of the similarity
+    corrections of E_b from the hard checks.  forward_seconds: one forward run of the problem (the
+    unit of forward_equivalents; None until timed).  u / opt_state: the unconstrained fitted
+    parameters and Adam's state (None until the gradient stage starts).  stage: the last stage
+    done (``STAGES``).  converged: every target within tolerance at the last hard check.
+    """
+
+    values: dict
+    reachable: dict
+    history: list
+    iteration: int
+    simulations: int
+    forward_equivalents: float
+    scale_history: list
+    bias: list | None
+    problem_values: dict | None
+    e_corr: float
+    forward_seconds: float | None
+    u: np.ndarray | None
+    opt_state: Any
+    stage: str
+    converged: bool
+
+
+_ARRAYS = ("u", "opt_state")  # saved as arrays; the rest of a FitState as JSON
+
+
+def initial_state(values: dict) -> FitState:
+    """The state of a fit that has not started, at physical ``values``."""
+    return FitState(values={k: float(v) for k, v in values.items()}, reachable={}, history=[], iteration=0,
+                    simulations=0, forward_equivalents=0.0, scale_history=[], bias=None, problem_values=None,
+                    e_corr=1.0, forward_seconds=None, u=None, opt_state=None, stage="start", converged=False)
+
+
+def save_state(path: str, state: FitState) -> None:
+    """Write ``state`` whole to ``path`` (.npz), atomically: u and the optax state's leaves as
+    arrays, every other field as JSON in ``meta``."""
+    meta = {k: v for k, v in state._asdict().items() if k not in _ARRAYS}
+    meta["has_u"], meta["has_opt_state"] = state.u is not None, state.opt_state is not None
+    leaves = [] if state.opt_state is None else jax.tree_util.tree_leaves(state.opt_state)
+    u = np.zeros(0) if state.u is None else np.asarray(state.u)
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, u=u, meta=json.dumps(meta), **{f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
+    os.replace(tmp, path)
+
+
+def load_state(path: str, opt_template=None) -> FitState:
+    """The FitState ``save_state`` wrote to ``path``.  The optax state comes back in the tree
+    structure of ``opt_template`` (any optax state of the same optimiser), else as its list of leaves."""
+    with np.load(path, allow_pickle=False) as saved:
+        meta = json.loads(str(saved["meta"]))
+        u = np.asarray(saved["u"])
+        leaves = [np.asarray(saved[f"opt_{i}"]) for i in range(len([k for k in saved.files if k.startswith("opt_")]))]
+    missing = [k for k in FitState._fields if k not in _ARRAYS and k not in meta]
+    if missing or "has_u" not in meta:
+        raise ValueError(f"{path}: not a fit state of this version (missing {', '.join(missing) or 'has_u'}); "
+                         f"rerun the fit without resuming")
+    opt_state = None
+    if meta["has_opt_state"]:
+        opt_state = leaves
+        if opt_template is not None:
+            opt_state = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(opt_template), leaves)
+    return FitState(**{k: meta[k] for k in FitState._fields if k not in _ARRAYS},
+                    u=u if meta["has_u"] else None, opt_state=opt_state)
 
 
 class Fitter:
-    """Holds the problem, the targets and the optimiser; ``run`` does the three stages."""
+    """Holds the problem, the targets and the options; ``run`` does the three stages.
+
+    What changes during a fit is ``state`` (a :class:`FitState`), passed through the stages
+    (``fit_poisson``, ``fit_scales``, ``fit_gradients``: each ``state -> state`` or
+    ``(state, hard result)``); ``values`` are its parameters.
+    """
 
     def __init__(self, targets, curve=None, config=None, specimen=None, options: FitOptions | None = None, log=print):
         from bpmjax.scenes.metrics import ucs_metrics
@@ -121,8 +226,6 @@ class Fitter:
         self.log = log
         self.base_config = config or load_config()
         self.specimen = specimen
-        self.simulations = 0
-        self.forward_equivalents = 0.0
         t = self.targets
         self.peak_target = t.peak_strain
         if self.peak_target is None and t.ucs_mpa and t.young_gpa:
@@ -132,108 +235,116 @@ class Fitter:
             self.peak_target = m["peak_strain"]
         if self.peak_target is None:
             raise ValueError("the targets need a peak strain, or both E and UCS, or a curve")
-        self.values = {k: self._config_value(k) for k in ("youngs_modulus", "strain_threshold", "angle_threshold",
-                                                           "diameter_ratio", "weibull_modulus")}
-        self.reachable = {}
+        self.soft_young, self.young_key = YOUNG_KEYS[t.young_kind]  # the E compared with the target
+        self.state = initial_state({k: self._config_value(k) for k in ("youngs_modulus", "strain_threshold",
+                                                                      "angle_threshold", "diameter_ratio",
+                                                                      "weibull_modulus")})
+        self._setups = {}  # (breakage, diameter ratio) -> base UCSSetup
+
+    @property
+    def values(self) -> dict:
+        """The physical parameters of the fit's state (a fit starts from them: set them before ``run``)."""
+        return self.state.values
+
+    @values.setter
+    def values(self, values: dict):
+        self.state = self.state._replace(values=dict(values))
 
     # ------------------------------------------------------------ helpers
     def _config_value(self, name):
         v = self.base_config["beams"][name]
         return float(v[0] if isinstance(v, list) else v)
 
-    def config_for(self, values: dict, breakage: str = "hard", extra: dict | None = None):
-        """The UCS config of the given physical values, with the similarity rescaling of speed and damping."""
-        base = self.base_config
-        lam = values["youngs_modulus"] / self._config_value("youngs_modulus")
-        root = math.sqrt(lam)
-        over = {
-            "beams": {k: float(values[k]) for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio")},
-            "platens": {"speed": base["platens"]["speed"] * root},
-            "damping": {"viscous": base["damping"]["viscous"] * root},
-        }
-        over["beams"]["breakage"] = breakage
-        if base["beams"]["weibull_modulus"] is not None:
-            over["beams"]["weibull_modulus"] = float(values["weibull_modulus"])
-        if base["contacts"]["youngs_modulus"] is not None:
-            over["contacts"] = {"youngs_modulus": base["contacts"]["youngs_modulus"] * lam}
-        for s, d in (extra or {}).items():
-            over.setdefault(s, {}).update(d)
-        sections = {s: dict(v) for s, v in base.sections.items()}
-        for s, d in over.items():
-            sections[s].update(d)
-        return load_config(text=config_toml(dataclasses.replace(base, sections=sections)))
+    def ucs_setup(self, values: dict, breakage: str = "hard"):
+        """The UCS test at physical ``values``: ``bpmjax.scenes.ucs.build_ucs`` (candidate parameters by
+        similarity), on a base set-up built once per breakage mode and diameter ratio."""
+        key = (breakage, float(values["diameter_ratio"]))
+        base = self._setups.get(key)
+        if base is None:
+            cfg = replace_config(self.base_config, {"beams": {"breakage": breakage}})
+            base = self._setups[key] = build_ucs(cfg, specimen=self.specimen,
+                                                 values={"diameter_ratio": values["diameter_ratio"]})
+        cand = {k: values[k] for k in ("youngs_modulus", "strain_threshold", "angle_threshold")}
+        if base.model.spec.disorder:
+            cand["weibull_modulus"] = values["weibull_modulus"]
+        return base.with_params(candidate_params(base, cand))
 
     def hard_run(self, values: dict):
-        """The truth: a hard-breakage UCS run to softening (bpmjax.ucs); returns its summary."""
-        import warnings
+        """The truth: a hard-breakage UCS run to softening (bpmjax.scenes.ucs.run_ucs); returns its result.
+        (Not counted in any state: the stages count theirs, ``_hard``.)"""
+        return run_ucs(self.ucs_setup(values, "hard"), quasi_static="ignore")
 
-        cfg = self.config_for(values, "hard")
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = run_ucs(build_ucs(cfg, specimen=self.specimen))
-        self.simulations += 1
-        self.forward_equivalents += 1.0
-        return res
+    def _hard(self, state: FitState, values: dict):
+        """A hard run at ``values``, counted in ``state``: (next state, result)."""
+        res = self.hard_run(values)
+        return state._replace(simulations=state.simulations + 1, forward_equivalents=state.forward_equivalents + 1.0), res
+
+    def achieved(self, summary: dict, key: str) -> float:
+        """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
+        for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
+        return float(summary[self.young_key if key == "young_gpa" else key])
 
     def _problem(self, values, breakage="soft", strain_end=None):
-        cfg = self.config_for(values, breakage)
-        setup = build_ucs(cfg, specimen=self.specimen)
-        strain_per_step = float(setup.params.dt) * setup.speed / setup.height
+        setup = self.ucs_setup(values, breakage)
         end = strain_end or self.options.past_peak * self.peak_target
-        every = max(1, int(math.ceil(end / strain_per_step / self.options.n_points)))
+        every = max(1, int(math.ceil(end / setup.strain_per_step / self.options.n_points)))
         return UCSProblem(setup, self.options.n_points, every)
 
     # ------------------------------------------------------------ stage 1: Poisson -> beta
-    def fit_poisson(self):
+    def fit_poisson(self, state: FitState) -> FitState:
+        """Stage 1: the diameter ratio by bisection on Poisson's ratio (elastic runs); the next state."""
         t = self.targets
+        state = state._replace(stage="poisson")
         if t.poisson is None or "diameter_ratio" not in self.options.fit:
-            return
+            return state
         lo, hi = 1.0 / 12.0, 1.0 / 3.0
+        cost = {"simulations": state.simulations, "forward_equivalents": state.forward_equivalents}
 
         def nu_at(beta):
-            v = dict(self.values, diameter_ratio=beta)
+            v = dict(state.values, diameter_ratio=beta)
             prob = self._problem(v, "off", strain_end=0.5 * self.peak_target)
             out = jax.jit(prob.curve)({"youngs_modulus": jnp.asarray(v["youngs_modulus"])})
-            self.simulations += 1
-            self.forward_equivalents += 0.5 / self.options.past_peak
+            cost["simulations"] += 1
+            cost["forward_equivalents"] += 0.5 / self.options.past_peak
             eps = prob.strain_grid()
-            stress, lat = np.asarray(out["stress"]), np.asarray(out["lateral"])
+            stress, lat = np.asarray(out["axial_stress_MPa"]), np.asarray(out["lateral_strain"])
             sel = eps > 0.2 * eps[-1]
             return float(-np.polyfit(eps[sel], lat[sel], 1)[0]), float(np.polyfit(eps[sel], stress[sel], 1)[0])
 
         nu_lo, _ = nu_at(lo)
         nu_hi, _ = nu_at(hi)
-        self.reachable["poisson"] = sorted([nu_lo, nu_hi])
+        reachable = {**state.reachable, "poisson": sorted([nu_lo, nu_hi])}
         self.log(f"Poisson's ratio reachable with diameter ratio {lo:.3f}..{hi:.3f}: {min(nu_lo, nu_hi):.3f}..{max(nu_lo, nu_hi):.3f}")
         if not (min(nu_lo, nu_hi) <= t.poisson <= max(nu_lo, nu_hi)):
-            best = lo if abs(nu_lo - t.poisson) < abs(nu_hi - t.poisson) else hi
-            self.values["diameter_ratio"] = best
-            self.log(f"target Poisson's ratio {t.poisson:.3f} is unreachable: diameter ratio set to {best:.3f}")
-            return
-        a, b, fa = lo, hi, nu_lo - t.poisson
-        for _ in range(self.options.beta_iterations):
-            m = 0.5 * (a + b)
-            fm = nu_at(m)[0] - t.poisson
-            if (fm < 0) == (fa < 0):
-                a, fa = m, fm
-            else:
-                b = m
-        self.values["diameter_ratio"] = 0.5 * (a + b)
-        self.log(f"diameter ratio {self.values['diameter_ratio']:.4f} for Poisson's ratio {t.poisson:.3f}")
+            beta = lo if abs(nu_lo - t.poisson) < abs(nu_hi - t.poisson) else hi
+            self.log(f"target Poisson's ratio {t.poisson:.3f} is unreachable: diameter ratio set to {beta:.3f}")
+        else:
+            a, b, fa = lo, hi, nu_lo - t.poisson
+            for _ in range(self.options.beta_iterations):
+                m = 0.5 * (a + b)
+                fm = nu_at(m)[0] - t.poisson
+                if (fm < 0) == (fa < 0):
+                    a, fa = m, fm
+                else:
+                    b = m
+            beta = 0.5 * (a + b)
+            self.log(f"diameter ratio {beta:.4f} for Poisson's ratio {t.poisson:.3f}")
+        return state._replace(values={**state.values, "diameter_ratio": float(beta)}, reachable=reachable, **cost)
 
     # ------------------------------------------------------------ stage 2: scales
     def scale_targets(self):
-        """E (GPa) and UCS (MPa) to match by the closed-form scalings: the targets', else the curve's."""
+        """E (GPa, of ``targets.young_kind``) and UCS (MPa) to match by the closed-form scalings:
+        the targets', else the curve's."""
         from bpmjax.scenes.metrics import ucs_metrics
 
         young, ucs = self.targets.young_gpa, self.targets.ucs_mpa
         if self.curve is not None and (young is None or ucs is None):
             m = ucs_metrics(self.curve.axial_strain, self.curve.axial_stress_mpa)
-            young = young if young is not None else m["young_tangent"] / 1e3
+            young = young if young is not None else m[f"young_{self.targets.young_kind}"] / 1e3
             ucs = ucs if ucs is not None else m["ucs"]
         return young, ucs
 
-    def fit_scales(self):
+    def fit_scales(self, state: FitState):
         """Stage 2: the beam modulus by similarity and the strength by threshold scaling, hard runs.
 
         Similarity (exact): every stress is proportional to E_b, so E_b <- E_b E_t / E.
@@ -241,35 +352,41 @@ class Fitter:
         Kun-Herrmann measure (eps/eps_th)^2 + theta/theta_th is unchanged when the deformation
         and both thresholds are multiplied by k, so the curve up to failure becomes
         k sigma(eps/k): UCS and peak strain scale by k, E not at all. The two are solved
-        together (the tangent E at 50 % of the peak feels pre-peak damage, the network is not
-        exactly linear) until E and UCS are within tolerance or ``scale_runs`` hard runs are spent.
+        together (E at 50 % of the peak feels pre-peak damage, the network is not exactly
+        linear) until E (tangent or secant, as the target says) and UCS are within tolerance or
+        ``scale_runs`` hard runs are spent.  Returns (next state, the last hard run or None);
+        the state is ``converged`` when that run meets every target.
         """
         young_t, ucs_t = self.scale_targets()
         fit = self.options.fit
         scale_e = young_t is not None and "youngs_modulus" in fit
         scale_k = ucs_t is not None and "strain_threshold" in fit and "angle_threshold" in fit
-        self.scale_history = []
+        state = state._replace(stage="scales", scale_history=[])
         if not (scale_e or scale_k):
-            return None
+            return state, None
         # Broyden's method in logs: x = (log E_b, log k), r = (log E/E_t, log UCS/UCS_t); the
         # first Jacobian is what the two scalings say ([[1, 0], [1, 1]]: E ~ E_b, UCS ~ E_b k),
         # the updates learn how far pre-peak damage couples E to k on this specimen.
         res, x_prev, r_prev = None, None, None
         jac = np.array([[1.0, 0.0], [1.0, 1.0]])
-        base = {k: self.values[k] for k in ("youngs_modulus", "strain_threshold", "angle_threshold")}
+        scaled = ("youngs_modulus", "strain_threshold", "angle_threshold")
+        base = {k: state.values[k] for k in scaled}
         x = np.zeros(2)
+        rows = []
         for n in range(self.options.scale_runs):
-            res = self.hard_run(self.values)
+            state, res = self._hard(state, state.values)
             s = res.summary
-            row = {"run": n + 1, **{k: self.values[k] for k in ("youngs_modulus", "strain_threshold", "angle_threshold")},
-                   "young_gpa": s["young_gpa"], "ucs_mpa": s["ucs_mpa"], "peak_strain": s["peak_strain"], "poisson": s["poisson"]}
-            self.scale_history.append(row)
-            self.log(f"scale run {n + 1}: E = {s['young_gpa']:.2f} GPa, UCS = {s['ucs_mpa']:.1f} MPa")
-            if not (math.isfinite(s["young_gpa"]) and s["young_gpa"] > 0 and s["ucs_mpa"] > 0):
+            young = self.achieved(s, "young_gpa")
+            row = {"run": n + 1, **{k: state.values[k] for k in scaled},
+                   **{k: float(s[k]) for k in dict.fromkeys(("young_gpa", self.young_key, "ucs_mpa", "peak_strain", "poisson"))}}
+            rows.append(row)
+            state = state._replace(scale_history=list(rows))
+            self.log(f"scale run {n + 1}: E = {young:.2f} GPa ({self.targets.young_kind}), UCS = {s['ucs_mpa']:.1f} MPa")
+            if not (math.isfinite(young) and young > 0 and s["ucs_mpa"] > 0):
                 break
-            r = np.array([math.log(s["young_gpa"] / young_t) if scale_e else 0.0,
+            r = np.array([math.log(young / young_t) if scale_e else 0.0,
                           math.log(s["ucs_mpa"] / ucs_t) if scale_k else 0.0])
-            e_ok = not scale_e or self._within("young_gpa", s["young_gpa"], young_t)
+            e_ok = not scale_e or self._within("young_gpa", young, young_t)
             u_ok = not scale_k or self._within("ucs_mpa", s["ucs_mpa"], ucs_t)
             if (e_ok and u_ok) or n + 1 == self.options.scale_runs:
                 break
@@ -286,16 +403,22 @@ class Fitter:
                 step[on] = -r[on]
             step = np.clip(step, -5.0, 5.0)  # never more than a factor e^5 in one run
             x_prev, r_prev, x = x, r, x + step
-            self.values["youngs_modulus"] = base["youngs_modulus"] * math.exp(x[0])
+            values = dict(state.values, youngs_modulus=base["youngs_modulus"] * math.exp(x[0]))
             for name in ("strain_threshold", "angle_threshold"):
-                self.values[name] = float(np.clip(base[name] * math.exp(x[1]), *BOUNDS[name]))
-        return res
+                values[name] = float(np.clip(base[name] * math.exp(x[1]), *BOUNDS[name]))
+            state = state._replace(values=values)
+        if res is not None:
+            state = state._replace(converged=self.within_tolerance(res.summary, state.reachable))
+        return state, res
 
     # ------------------------------------------------------------ stage 3: gradients
-    def loss_fn(self, prob, grid_stress=None):
+    def loss_fn(self, prob, grid_stress=None, values=None):
+        """The gradient stage's loss ``loss(u, temperature, bias) -> (value, aux)`` on ``prob``; the
+        parameters not fitted by gradient are those of ``values`` (default: the state's)."""
         t = self.targets
         names = self.fitted_names()
-        fixed = {k: v for k, v in self.values.items() if k not in names}
+        fixed = {k: v for k, v in (self.values if values is None else values).items() if k not in names}
+        young = self.soft_young  # the soft E of the target's kind (tangent or secant)
         lab_peak = None if grid_stress is None else float(np.nanmax(grid_stress))
         mask = None if grid_stress is None else jnp.asarray(np.isfinite(grid_stress))
         lab = None if grid_stress is None else jnp.asarray(np.nan_to_num(grid_stress))
@@ -309,13 +432,13 @@ class Fitter:
                 if k not in names:
                     vals[k] = fixed[k]
             out = prob.curve(vals)
-            stress = out["stress"]
-            m = soft_metrics(strain, stress, out["lateral"])
+            stress = out["axial_stress_MPa"]
+            m = soft_metrics(strain, stress, out["lateral_strain"])
             # the best modulus factor for these thresholds (similarity: stress scales with E_b)
             if lab is not None and fit_e:
                 lam = jnp.sum(mask * stress * lab) / jnp.maximum(jnp.sum(mask * stress**2), 1e-30)
             elif t.young_gpa and fit_e:
-                lam = t.young_gpa * 1e3 / (bias[0] * m["young"])
+                lam = t.young_gpa * 1e3 / (bias[0] * m[young])
             else:
                 lam = 1.0
             terms = {}
@@ -329,7 +452,7 @@ class Fitter:
                 # keeps the peak inside the simulated range when no peak strain is targeted
                 terms["peak_strain"] = DERIVED_PEAK_WEIGHT * (m["peak_strain"] / peak_target - 1.0) ** 2
             total = sum(terms.values())
-            aux = {"lambda": lam, "ucs": lam * bias[1] * m["ucs"], "young": lam * bias[0] * m["young"],
+            aux = {"lambda": lam, "ucs": lam * bias[1] * m["ucs"], "young": lam * bias[0] * m[young],
                    "poisson": m["poisson"],
                    "peak_strain": m["peak_strain"], **{f"term_{k}": v for k, v in terms.items()}}
             return total, aux
@@ -342,105 +465,96 @@ class Fitter:
     def fitted_names(self):
         return [k for k in ("strain_threshold", "angle_threshold", "weibull_modulus") if k in self.options.fit]
 
-    def within_tolerance(self, summary) -> bool:
+    def within_tolerance(self, summary, reachable=None) -> bool:
+        """Whether a hard run's summary meets every target (E of the target's kind); ``reachable``:
+        the Poisson stage's range (default: the state's)."""
         t = self.targets
+        unreachable = self.unreachable(reachable)
         for key in METRICS:
             target = getattr(t, key)
-            if target is None or (key == "poisson" and "poisson" in self.unreachable()):
+            if target is None or (key == "poisson" and "poisson" in unreachable):
                 continue
             if key == "poisson" and "diameter_ratio" not in self.options.fit:
                 continue
-            if not self._within(key, summary[key], target):
+            if not self._within(key, self.achieved(summary, key), target):
                 return False
         return True
 
     def _within(self, key, achieved, target) -> bool:
         return abs(achieved / target - 1.0) <= _tolerance(self.targets, key)
 
-    def unreachable(self):
+    def unreachable(self, reachable=None):
+        """Metric -> the range the network can give, for the targets outside it."""
         out = {}
-        r = self.reachable.get("poisson")
+        r = (self.state.reachable if reachable is None else reachable).get("poisson")
         if r is not None and self.targets.poisson is not None and not (r[0] <= self.targets.poisson <= r[1]):
-            out["poisson"] = r
+            out["poisson"] = list(r)
         return out
 
-    # ------------------------------------------------------------ the whole fit
-    def run(self, out_dir: str, resume: bool = False, progress: bool = True):
-        opts = self.options
-        os.makedirs(out_dir, exist_ok=True)
-        state_path = os.path.join(out_dir, "fit_state.npz")
-        t_start = time.perf_counter()
-        names = self.fitted_names()
-        history = []
-        start = 0
-        saved = None
-        scaled = None
-        if resume:
-            if not os.path.exists(state_path):
-                raise FileNotFoundError(f"{state_path}: nothing to resume (run without --resume first)")
-            saved = np.load(state_path, allow_pickle=False)
-            meta = json.loads(str(saved["meta"]))
-            self.values, self.reachable = meta["values"], {k: list(v) for k, v in meta["reachable"].items()}
-            history, start = meta["history"], meta["iteration"]
-            self.simulations, self.forward_equivalents = meta["simulations"], meta["forward_equivalents"]
-            self.log(f"resuming at iteration {start} from {state_path}")
-            self.scale_history = meta.get("scale_history", [])
-            self.bias = meta.get("bias", [1.0, 1.0])
-            self.problem_values = meta.get("problem_values") or dict(self.values)
-            self.e_corr = meta.get("e_corr", 1.0)
-        else:
-            self.bias = [1.0, 1.0]
-            self.fit_poisson()
-            scaled = self.fit_scales()
-            self._save(state_path, None, None, 0, history)  # a resume starts after stages 1-2
-            if scaled is not None and self.within_tolerance(scaled.summary):
-                self.log("every target within tolerance after the scaling stage: no gradient iteration needed")
-                return self._report(out_dir, scaled, history, True, time.perf_counter() - t_start, 0)
+    def _optimiser(self):
+        return optax.chain(optax.clip_by_global_norm(self.options.clip), optax.adam(self.options.learning_rate))
 
-        if not resume:
-            # the problem is built once at these values; a resume rebuilds it at the same ones, so
-            # the strain grid and the step count are the same and nothing but the iteration moves
-            self.problem_values, self.e_corr = dict(self.values), 1.0
-        prob = self._problem(self.problem_values, opts.breakage)
+    def read_state(self, path: str) -> FitState:
+        """The FitState saved at ``path``, its optax state in the tree of this fit's optimiser."""
+        template = self._optimiser().init(jnp.zeros(len(self.fitted_names())))
+        return load_state(path, opt_template=template)
+
+    # ------------------------------------------------------------ stage 3: the gradient loop
+    def fit_gradients(self, state: FitState, save=None, progress: bool = False):
+        """Stage 3: Adam through the UCS run from ``state`` (its iteration on) to ``options.iterations``
+        or until a hard check meets every target.  ``save(state)`` is called after each iteration.
+        Returns (next state, the last hard check's result, or None where none is valid at the
+        final values)."""
+        opts = self.options
+        names = self.fitted_names()
+        state = state._replace(stage="gradient")
+        if state.converged or state.iteration >= opts.iterations:
+            return state, None
+        # the problem is built once at these values; a resume rebuilds it at the same ones, so
+        # the strain grid and the step count are the same and nothing but the iteration moves
+        problem_values = state.problem_values or dict(state.values)
+        state = state._replace(problem_values=problem_values)
+        prob = self._problem(problem_values, opts.breakage)
         grid_stress = None
         if self.curve is not None:
             grid = prob.strain_grid()
             c = self.curve
             grid_stress = np.interp(grid, c.axial_strain, c.axial_stress_mpa, right=np.nan)
-        loss = self.loss_fn(prob, grid_stress)
+        loss = self.loss_fn(prob, grid_stress, values=state.values)
         value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
-        optimiser = optax.chain(optax.clip_by_global_norm(opts.clip), optax.adam(opts.learning_rate))
+        optimiser = self._optimiser()
         dtype = prob.setup.params.dt.dtype
-        u = jnp.asarray([to_unconstrained(k, self.values[k]) for k in names], dtype)
-        opt_state = optimiser.init(u)
-        if saved is not None and saved["u"].size:
-            u = jnp.asarray(saved["u"], dtype)
-            leaves, treedef = jax.tree_util.tree_flatten(opt_state)
-            opt_state = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(saved[f"opt_{i}"]) for i in range(len(leaves))])
-        if start < opts.iterations:
-            # one forward run of the problem: its time is the unit of the gradients' cost, and its
-            # curve gives the soft metrics (softmax peak, Gaussian window) at the scale stage's
-            # last hard run, whose ratios to the report's metrics (bpmjax.metrics) correct the
-            # loss, so that the gradient stage starts where the scaling left E and UCS
-            out = self._forward(prob, u, opts.temperature_start)
-            if not resume and scaled is not None and grid_stress is None:
-                raw = soft_metrics(jnp.asarray(prob.strain_grid()), out["stress"], out["lateral"])
-                h = scaled.summary
-                self.bias = [float(h["young_gpa"] * 1e3 / raw["young"]), float(h["ucs_mpa"] / raw["ucs"])]
-                self.log(f"soft-metric corrections from the hard run: E x{self.bias[0]:.4f}, UCS x{self.bias[1]:.4f}")
-        bias = jnp.asarray(self.bias, dtype)
-        e_ref = self.problem_values["youngs_modulus"]
-        e_corr = self.e_corr  # similarity corrections of E_b from the hard checks
+        if state.u is None:
+            u = jnp.asarray([to_unconstrained(k, state.values[k]) for k in names], dtype)
+            opt_state = optimiser.init(u)
+        else:
+            u = jnp.asarray(state.u, dtype)
+            opt_state = jax.tree_util.tree_map(jnp.asarray, state.opt_state)
+        # one forward run of the problem: its time is the unit of the gradients' cost, and its
+        # curve gives the soft metrics (softmax peak, Gaussian window) at the scale stage's
+        # last hard run, whose ratios to the report's metrics (bpmjax.scenes.metrics) correct the
+        # loss, so that the gradient stage starts where the scaling left E and UCS
+        state, out = self._forward(state, prob, u, opts.temperature_start)
+        if state.bias is None:
+            bias = [1.0, 1.0]
+            h = state.scale_history[-1] if state.scale_history else None
+            if h is not None and grid_stress is None and h[self.young_key] > 0 and h["ucs_mpa"] > 0:
+                raw = soft_metrics(jnp.asarray(prob.strain_grid()), out["axial_stress_MPa"], out["lateral_strain"])
+                bias = [float(h[self.young_key] * 1e3 / raw[self.soft_young]), float(h["ucs_mpa"] / raw["ucs"])]
+                self.log(f"soft-metric corrections from the hard run: E x{bias[0]:.4f}, UCS x{bias[1]:.4f}")
+            state = state._replace(bias=bias)
+        bias = jnp.asarray(state.bias, dtype)
+        e_ref = problem_values["youngs_modulus"]
         young_t = self.scale_targets()[0] if "youngs_modulus" in opts.fit else None
         ratio = opts.temperature_end / opts.temperature_start
-        converged = False
         bar = None
+        start = state.iteration
         if progress:
             from tqdm import tqdm
 
             bar = tqdm(total=opts.iterations, initial=start, desc="fit", unit="it", dynamic_ncols=True, mininterval=0.5)
-        it = start
         last_hard = None
+        history = list(state.history)
         for it in range(start, opts.iterations):
             temperature = opts.temperature_start * ratio ** (it / max(opts.iterations - 1, 1))
             t0 = time.perf_counter()
@@ -453,102 +567,133 @@ class Fitter:
             updates, opt_state = optimiser.update(grad, opt_state)
             u_new = optax.apply_updates(u, updates)
             seconds = time.perf_counter() - t0
-            self.simulations += 1
-            # forward-run equivalents: the gradient's time over a forward run's (the first one
-            # of a process includes compilation: counted as one)
-            self.forward_equivalents += 1.0 if it == start else seconds / self.forward_seconds
             lam = float(aux["lambda"])
             row = {"iteration": it + 1, "loss": float(value), "grad_norm": grad_norm, "seconds": seconds,
-                   "temperature": temperature, "youngs_modulus_pa": e_ref * lam * e_corr,
+                   "temperature": temperature, "youngs_modulus_pa": e_ref * lam * state.e_corr,
                    **{f"{k}": float(to_physical(k, u[i])) for i, k in enumerate(names)},
-                   "diameter_ratio": self.values["diameter_ratio"],
+                   "diameter_ratio": state.values["diameter_ratio"],
                    "ucs_mpa": float(aux["ucs"]), "young_gpa": float(aux["young"]) / 1e3,
                    "poisson": float(aux["poisson"]), "peak_strain": float(aux["peak_strain"])}
-            history.append(row)
             u = u_new
+            values = dict(state.values)
             for i, k in enumerate(names):
-                self.values[k] = float(to_physical(k, u[i]))
-            self.values["youngs_modulus"] = e_ref * lam * e_corr
+                values[k] = float(to_physical(k, u[i]))
+            values["youngs_modulus"] = e_ref * lam * state.e_corr
+            # forward-run equivalents: the gradient's time over a forward run's (the first one
+            # of a process includes compilation: counted as one)
+            step_cost = 1.0 if it == start else seconds / state.forward_seconds
+            state = state._replace(values=values, iteration=it + 1, simulations=state.simulations + 1,
+                                   forward_equivalents=state.forward_equivalents + step_cost,
+                                   u=np.asarray(u), opt_state=opt_state)
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix_str(f"loss={value:.3g} E={row['young_gpa']:.1f} GPa nu={row['poisson']:.3f} UCS={row['ucs_mpa']:.1f} MPa")
             last_hard = None
             if (it + 1) % opts.check_every == 0 or it + 1 == opts.iterations:
-                last_hard = self.hard_run(self.values)
+                state, last_hard = self._hard(state, state.values)
                 hard = dict(last_hard.summary)
-                history[-1].update({f"hard_{k}": hard[k] for k in METRICS})
-                if young_t is not None and hard["young_gpa"] > 0:
+                row.update({f"hard_{k}": float(hard[k]) for k in dict.fromkeys((*METRICS, self.young_key))})
+                young = self.achieved(hard, "young_gpa")
+                if young_t is not None and young > 0:
                     # similarity (exact): the run at E_b x young_t / E gives E = young_t and every stress
                     # scaled alike; the correction is kept, the final report re-runs it for real
-                    fix = young_t / hard["young_gpa"]
+                    fix = young_t / young
                     if abs(fix - 1.0) > 1e-6:
-                        e_corr *= fix
-                        self.e_corr = e_corr
-                        self.values["youngs_modulus"] *= fix
-                        hard["young_gpa"] *= fix
-                        hard["ucs_mpa"] *= fix
+                        values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
+                        state = state._replace(e_corr=state.e_corr * fix, values=values)
+                        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa"):
+                            hard[k] *= fix
                         last_hard = None
-                converged = self.within_tolerance(hard)
-            self._save(state_path, u, opt_state, it + 1, history)
-            if converged:
+                state = state._replace(converged=self.within_tolerance(hard, state.reachable))
+            history.append(row)
+            state = state._replace(history=list(history))
+            if save is not None:
+                save(state)
+            if state.converged:
                 break
         if bar is not None:
             bar.close()
-        final = last_hard if last_hard is not None else self.hard_run(self.values)  # the truth: hard breakage
-        return self._report(out_dir, final, history, converged, time.perf_counter() - t_start, it + 1 if history else start)
+        return state, last_hard
 
-    def _forward(self, prob, u, temperature):
-        """One forward run of the problem at ``u`` (compiled first, then timed): its curve."""
+    def _forward(self, state: FitState, prob, u, temperature):
+        """One forward run of the problem at ``u`` (compiled first, then timed): (next state, its curve)."""
         names = self.fitted_names()
         vals = {k: to_physical(k, u[i]) for i, k in enumerate(names)}
         dtype = prob.setup.params.dt.dtype
         vals.update({"youngs_modulus": jnp.asarray(prob.ref_modulus, dtype), "soft_temperature": jnp.asarray(temperature, dtype)})
         f = jax.jit(prob.curve)
-        jax.block_until_ready(f(vals)["stress"])
+        jax.block_until_ready(f(vals)["axial_stress_MPa"])
         t0 = time.perf_counter()
         out = jax.block_until_ready(f(vals))
-        self.forward_seconds = time.perf_counter() - t0
-        self.simulations += 1
-        self.forward_equivalents += 1.0
-        return out
+        return state._replace(forward_seconds=time.perf_counter() - t0, simulations=state.simulations + 1,
+                              forward_equivalents=state.forward_equivalents + 1.0), out
 
-    def _save(self, path, u, opt_state, iteration, history):
-        leaves = [] if opt_state is None else jax.tree_util.tree_leaves(opt_state)
-        meta = {"values": self.values, "reachable": self.reachable, "history": history, "iteration": iteration,
-                "simulations": self.simulations, "forward_equivalents": self.forward_equivalents,
-                "scale_history": getattr(self, "scale_history", []), "bias": getattr(self, "bias", [1.0, 1.0]),
-                "problem_values": getattr(self, "problem_values", None), "e_corr": getattr(self, "e_corr", 1.0)}
-        tmp = path + ".tmp.npz"
-        u = np.zeros(0) if u is None else np.asarray(u)  # none yet: the gradient stage starts from the values
-        np.savez(tmp, u=u, meta=json.dumps(meta), **{f"opt_{i}": np.asarray(l) for i, l in enumerate(leaves)})
-        os.replace(tmp, path)
+    # ------------------------------------------------------------ the whole fit
+    def run(self, out_dir: str, resume: bool = False, progress: bool = True):
+        """The three stages from ``values`` (or, with ``resume``, from ``out_dir/fit_state.npz``, at
+        the stage and iteration saved), the final hard re-run and the report: (summary, params, final)."""
+        os.makedirs(out_dir, exist_ok=True)
+        state_path = os.path.join(out_dir, STATE_FILE)
+        t_start = time.perf_counter()
+        if resume:
+            if not os.path.exists(state_path):
+                raise FileNotFoundError(f"{state_path}: nothing to resume (run without --resume first)")
+            state = self.read_state(state_path)
+            self.log(f"resuming at iteration {state.iteration} from {state_path}")
+        else:
+            state = initial_state(self.values)
 
-    def _report(self, out_dir, final, history, converged, wall, iterations):
+        def save(s):
+            self.state = s
+            save_state(state_path, s)
+
+        final = None
+        if state.stage == "start":
+            state = self.fit_poisson(state)
+            save(state)
+        if state.stage == "poisson":
+            state, scaled = self.fit_scales(state)
+            save(state)  # a resume starts after stages 1-2
+            if state.converged:
+                self.log("every target within tolerance after the scaling stage: no gradient iteration needed")
+                final = scaled
+        if final is None:
+            state, final = self.fit_gradients(state, save=save, progress=progress)
+        if final is None:
+            state, final = self._hard(state, state.values)  # the truth: hard breakage
+        self.state = state
+        return self._report(out_dir, final, state, time.perf_counter() - t_start)
+
+    def _report(self, out_dir, final, state: FitState, wall):
         from bpmjax.packing.specimen import write_specimen
 
         s = final.summary
         t = self.targets
+        history = state.history
+        unreachable = self.unreachable(state.reachable)
         metrics = {}
         for key in METRICS:
             target = getattr(t, key)
-            achieved = float(s[key])
+            achieved = self.achieved(s, key)
             entry = {"target": target, "achieved": achieved,
                      "relative_error": None if target is None else achieved / target - 1.0,
                      "tolerance": None if target is None else _tolerance(t, key)}
-            if key in self.unreachable():
-                entry["reachable_range"] = self.unreachable()[key]
+            if key == "young_gpa":
+                entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
+            if key in unreachable:
+                entry["reachable_range"] = unreachable[key]
                 entry["status"] = "unreachable: outside the range the beam network can give (lower the diameter ratio bound or accept)"
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             metrics[key] = entry
         summary = {
             "metrics": metrics,
-            "iterations": iterations,
-            "simulations": self.simulations,
-            "forward_equivalents": round(self.forward_equivalents, 2),
+            "iterations": state.iteration,
+            "simulations": state.simulations,
+            "forward_equivalents": round(state.forward_equivalents, 2),
             "wall_seconds": wall,
-            "converged": bool(converged),
-            "scale_runs": getattr(self, "scale_history", []),
+            "converged": bool(state.converged),
+            "scale_runs": state.scale_history,
             "hard_rerun": {k: s[k] for k in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain",
                                               "quasi_static_error", "n_particles", "n_beams", "steps")},
             "units": "ucs MPa, young GPa, strains as fractions",
@@ -556,9 +701,9 @@ class Fitter:
         units = {"youngs_modulus": "Pa", "strain_threshold": "1", "angle_threshold": "rad", "diameter_ratio": "1",
                  "weibull_modulus": "1"}
         params = {k: {"value": float(v), "unit": units[k], "fitted": k in self.options.fit,
-                      "bounds": list(BOUNDS[k])} for k, v in self.values.items()}
+                      "bounds": list(BOUNDS[k])} for k, v in state.values.items()}
         params["youngs_modulus"]["fitted"] = "youngs_modulus" in self.options.fit
-        cfg = self.config_for(self.values, "hard")
+        cfg = config_of(final.setup)  # the parameters, platen speed and time step of the final run, written out
         spec_path = os.path.join(out_dir, "specimen.h5")
         if self.specimen is not None:
             write_specimen(spec_path, self.specimen)
@@ -597,7 +742,7 @@ class Fitter:
             ax[0].axhline(t.ucs_mpa, color="gray", ls=":", label=f"target UCS {t.ucs_mpa:g} MPa")
         if t.young_gpa:
             e = np.linspace(0, self.peak_target, 10)
-            ax[0].plot(e * 100, t.young_gpa * 1e3 * e, ":", color="C2", label=f"target E {t.young_gpa:g} GPa")
+            ax[0].plot(e * 100, t.young_gpa * 1e3 * e, ":", color="C2", label=f"target E {t.young_gpa:g} GPa ({t.young_kind})")
         ax[0].set_xlabel("axial strain (%)")
         ax[0].set_ylabel("axial stress (MPa)")
         ax[0].legend(fontsize=8)

@@ -47,11 +47,21 @@ import os
 import time
 from typing import Callable, Sequence
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from scipy.stats import qmc
+from tqdm import tqdm
 
-from bpmjax.core.model import ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.contacts import neighbours
+from bpmjax.core.errors import MAX_REALLOCATIONS, Error, describe
+from bpmjax.io.scene import SceneError, read_toml, validate_section
+from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
+from calibrate.defaults import DEFAULT_CONFIG
+from calibrate.fit import soft_metrics
 
 from .simulator import UCSProblem
 
@@ -80,7 +90,7 @@ METRICS = {
 #: metrics with a gradient (the differentiable definitions of ``calibrate.fit.soft_metrics``)
 GRADIENT_METRICS = {"ucs_mpa": "MPa", "young_gpa": "GPa", "poisson": "1", "peak_strain": "1"}
 CURVES = ("axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams")
-ERR_NONFINITE_CURVE = ERR_NAN  # a NaN in a member's curve is reported with the NaN bit
+ERR_NONFINITE_CURVE = int(Error.NAN)  # a NaN in a member's curve is reported with the NaN bit
 
 
 # ------------------------------------------------------------------ designs
@@ -122,7 +132,6 @@ def design(ranges: Sequence[Range], kind: str = "lhs", members: int | None = Non
     levels).  lhs / sobol: ``members`` points of ``scipy.stats.qmc.LatinHypercube`` /
     scrambled ``Sobol`` (seeded; Sobol is balanced for a power of two).
     """
-    from scipy.stats import qmc
 
     ranges = list(ranges)
     if not ranges:
@@ -233,15 +242,16 @@ class Sweeper:
             # the hard mask has no derivative: run hard forward with the soft derivative backward
             spec = dataclasses.replace(spec, breakage="straight_through")
         self.setup = self._with_batch_axis(setup, spec)
-        strain_per_step = float(setup.params.dt) * setup.speed / setup.height
         end = strain_end if strain_end is not None else setup.config["loading"]["strain_limit"]
-        self.curve_every = max(1, int(math.ceil(end / strain_per_step / n_points)))
+        # the record has the UCS scene's own resolution ([simulation] curve_every): metrics come
+        # from it, exactly as a single run's; n_points only sets what is stored
+        self.curve_every = setup.curve_every
+        self.n_record = setup.steps_to(end) // self.curve_every
         self.n_points = n_points
-        self.problem = UCSProblem(self.setup, n_points, self.curve_every, names=self.names)
+        self.problem = UCSProblem(self.setup, self.n_record, self.curve_every, names=self.names)
         self._compiled = None
         self.mesh = None
         if len(self.devices) > 1 or jax.process_count() > 1:
-            from jax.sharding import Mesh
 
             self.mesh = Mesh(np.asarray(self.devices), (AXIS,))
 
@@ -258,17 +268,17 @@ class Sweeper:
         return self.problem.n_steps
 
     def strain_grid(self) -> np.ndarray:
-        return self.problem.strain_grid()
+        """The common strain grid the curves are stored on: ``n_points`` points over the reference run."""
+        end = self.n_steps * self.setup.strain_per_step
+        return (np.arange(self.n_points) + 1.0) / self.n_points * end
 
     # -- one member (traced)
     def _member(self, values):
         prob = self.problem
-        from .fit import soft_metrics
 
         def run(v):
             out = prob.curve(v)
-            strain = prob.strain_grid(v, xp=jnp)
-            m = soft_metrics(strain, out["stress"], out["lateral"])
+            m = soft_metrics(out["axial_strain"], out["axial_stress_MPa"], out["lateral_strain"])
             soft = {"ucs_mpa": m["ucs"], "young_gpa": m["young"] / 1e3, "poisson": m["poisson"],
                     "peak_strain": m["peak_strain"]}
             return soft, out
@@ -288,7 +298,6 @@ class Sweeper:
         host = {k: np.asarray(values[k], dtype) for k in self.names}
         if self.mesh is None:
             return {k: jnp.asarray(v) for k, v in host.items()}
-        from jax.sharding import NamedSharding, PartitionSpec
 
         sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
         return {k: jax.make_array_from_callback((b,), sharding, lambda idx, v=v: v[idx]) for k, v in host.items()}
@@ -296,7 +305,6 @@ class Sweeper:
     @staticmethod
     def _gather(tree):
         if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
 
             tree = multihost_utils.process_allgather(tree, tiled=True)
         return jax.tree_util.tree_map(np.asarray, tree)
@@ -308,17 +316,21 @@ class Sweeper:
         # pad with copies of the first member (results dropped): one compiled shape
         padded = {k: np.concatenate([np.asarray(values[k], float), np.full(b - n, float(np.asarray(values[k])[0]))])
                   for k in self.names}
-        while True:
+        for _ in range(MAX_REALLOCATIONS + 1):
             if self._compiled is None:
                 self._compiled = self._build()
             out, jac = self._gather(self._compiled(self._inputs(padded, b)))
             err = np.asarray(out["error"]).astype(np.int64)
-            nan = ~np.all(np.isfinite(out["stress"]), axis=1)
-            sound = (err & ~ERR_NEIGHBOUR_OVERFLOW) == 0
-            if np.any((err[:n] & ERR_NEIGHBOUR_OVERFLOW != 0) & sound[:n] & ~nan[:n]):
+            nan = ~np.all(np.isfinite(out["axial_stress_MPa"]), axis=1)
+            sound = (err & ~int(Error.NEIGHBOUR_OVERFLOW)) == 0
+            if np.any((err[:n] & int(Error.NEIGHBOUR_OVERFLOW) != 0) & sound[:n] & ~nan[:n]):
                 self._grow_contacts()
                 continue
             break
+        else:
+            raise RuntimeError(f"the contact list still overflowed after {MAX_REALLOCATIONS} reallocations (capacity "
+                               f"{self.setup.model.spec.contacts.neighbours.capacity} pairs): the specimen is denser "
+                               f"than the list allows; raise [contacts] capacity_factor or lower [contacts] skin")
         status = (err | np.where(nan, ERR_NONFINITE_CURVE, 0))[:n].astype(np.int32)
         res = {k: np.asarray(v)[:n] for k, v in out.items()}
         res["status"] = status
@@ -327,57 +339,35 @@ class Sweeper:
         return res
 
     def _grow_contacts(self):
-        from bpmjax.contacts import neighbours
 
         spec = self.setup.model.spec
         c = spec.contacts
         c = dataclasses.replace(c, neighbours=neighbours.reallocate(c.neighbours, 2.0))
         spec = dataclasses.replace(spec, contacts=c)
         self.setup = dataclasses.replace(self.setup, model=dataclasses.replace(self.setup.model, spec=spec))
-        self.problem = UCSProblem(self.setup, self.n_points, self.curve_every, names=self.names)
+        self.problem = UCSProblem(self.setup, self.n_record, self.curve_every, names=self.names)
         self._compiled = None
 
     # -- host post-processing of one member
     def member_result(self, values: dict, raw: dict, i: int) -> dict:
-        """Curves on the common grid and metrics of member ``i`` of a chunk's ``raw`` output."""
-        from bpmjax.core.errors import describe
-        from bpmjax.scenes.ucs import summarize
+        """Curves on the common grid and metrics of member ``i`` of a chunk's ``raw`` output.
 
-        v = {k: float(np.asarray(values[k])[i]) for k in self.names}
-        strain = np.asarray(self.problem.strain_grid(v), float)
-        own = {
-            "axial_strain": strain,
-            "axial_stress_MPa": np.asarray(raw["stress"][i], float),
-            "lateral_strain": np.asarray(raw["lateral"][i], float),
-            "stress_top_MPa": np.asarray(raw["top"][i], float),
-            "stress_bottom_MPa": np.asarray(raw["bottom"][i], float),
-            "broken_beams": np.asarray(raw["broken"][i], float),
-        }
+        The metrics are the UCS scene's own (``bpmjax.scenes.ucs.summarize``) on the member's full
+        record up to where a single run would have stopped (``stop_index``): a fixed-length
+        member runs on past failure, a single run does not.
+        """
+
+        own = {k: np.asarray(raw[k][i], float) for k in CURVE_COLUMNS}
         status = int(raw["status"][i])
         grid = self.strain_grid()
-        curves = {k: np.interp(grid, strain, own[k], right=np.nan) for k in CURVES}
+        curves = {k: np.interp(grid, own["axial_strain"], own[k], left=np.nan, right=np.nan) for k in CURVES}
         metrics = {k: float("nan") for k in METRICS}
         if status == 0:
-            # metrics of the curve up to where the UCS scene's stop criterion ends a single run
-            # (after broken beams, stress below stop_fraction x the peak so far): a fixed-length
-            # member runs on, and the failed network re-hardening against the platens made the
-            # late maximum pass for the UCS (measured on the shipped sweep: "UCS" 171 MPa at the
-            # end of the run, E 0.44 GPa from a post-failure window; the first peak was 138 MPa)
-            end = _stop_index(own, self.setup.config["loading"]["stop_fraction"])
-            s = summarize(self.setup, {k: v[: end + 1] for k, v in own.items()}, self.n_steps, 0.0)
+            end = stop_index(own, self.setup.config["loading"]["stop_fraction"])
+            s = summarize(self.setup, {k: v[: end + 1] for k, v in own.items()}, (end + 1) * self.curve_every, 0.0)
             metrics = {k: float(s[k]) for k in METRICS}
         return {"curves": curves, "metrics": metrics, "status": status,
                 "message": "ok" if status == 0 else describe(status)}
-
-
-def _stop_index(curve: dict, stop_fraction: float) -> int:
-    """Last curve index a UCS run (``bpmjax.ucs.run_ucs``) would record: the first point with broken
-    beams and stress below ``stop_fraction`` x the peak so far, or the end (at least index 2)."""
-    from bpmjax.scenes.ucs import softened
-
-    sig = curve["axial_stress_MPa"]
-    stop = np.nonzero(softened(sig, curve["broken_beams"], np.maximum.accumulate(sig), stop_fraction))[0]
-    return max(int(stop[0]), 2) if len(stop) else len(sig) - 1
 
 
 def sweep(setup, table: dict, *, strain_end: float | None = None, n_points: int = 50, batch_size="auto",
@@ -403,17 +393,15 @@ def run_members(sweeper: Sweeper, values: dict, todo, batch_size="auto", progres
                 on_chunk: Callable | None = None, result: SweepResult | None = None) -> SweepResult:
     """Run the members ``todo`` (indices into ``values``) in chunks; fills and returns ``result``."""
     names = sweeper.names
-    m = len(values[names[0]])
     nd = len(sweeper.devices)
     if batch_size == "auto":
-        batch_size = auto_batch_size(sweeper.setup, sweeper.n_points, sweeper.curve_every, sweeper.gradients, nd)
+        batch_size = auto_batch_size(sweeper.setup, sweeper.n_record, sweeper.curve_every, sweeper.gradients, nd)
     batch_size = int(math.ceil(min(int(batch_size), max(len(todo), 1)) / nd) * nd)
     if result is None:
         result = empty_result(sweeper, values, batch_size)
     t0 = time.perf_counter()
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=len(todo), desc="sweep", unit="member", dynamic_ncols=True)
     try:
@@ -497,7 +485,6 @@ class SweepFile:
 
 def read_sweep_file(path: str, text: str | None = None) -> SweepFile:
     """Read and check a sweep file; errors name the file, the table and the key (SceneError)."""
-    from bpmjax.io.scene import SceneError, read_toml, validate_section
 
     text, data = read_toml(path, text)
     for section in data:
@@ -540,7 +527,6 @@ def read_sweep_file(path: str, text: str | None = None) -> SweepFile:
 
 def _write_h5(path: str, result: SweepResult, done: np.ndarray, attrs: dict):
     """The whole file, written to ``path.tmp`` and renamed: a stop mid-write never corrupts it."""
-    import h5py
 
     tmp = path + ".tmp"
     with h5py.File(tmp, "w") as f:
@@ -557,7 +543,7 @@ def _write_h5(path: str, result: SweepResult, done: np.ndarray, attrs: dict):
         for k, v in result.metrics.items():
             g.create_dataset(k, data=v).attrs["units"] = METRICS[k]
         f.create_dataset("status", data=result.status).attrs["meaning"] = (
-            "engine error bits (bpmjax.model ERR_*): 0 sound, -1 not run; status_text says why")
+            "engine error bits (bpmjax.core.errors.Error): 0 sound, -1 not run; status_text says why")
         f.create_dataset("status_text", data=np.asarray(result.messages, dtype=object), dtype=h5py.string_dtype())
         f.create_dataset("done", data=done)
         if result.gradients is not None:
@@ -574,7 +560,6 @@ def _write_h5(path: str, result: SweepResult, done: np.ndarray, attrs: dict):
 
 def read_sweep_h5(path: str) -> tuple[SweepResult, np.ndarray, dict]:
     """(result, done mask, attributes) of a ``sweep.h5``."""
-    import h5py
 
     with h5py.File(path, "r") as f:
         attrs = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in f.attrs.items()}
@@ -605,10 +590,7 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
     kept and never rerun, the rest run in chunks.  One of another sweep file is refused
     unless ``overwrite``.
     """
-    from bpmjax.io.scene import SceneError
-    from bpmjax.scenes.ucs import build_ucs, config_toml, load_config, load_specimen
 
-    from .cli import DEFAULT_CONFIG
 
     sf = read_sweep_file(path)
     o = sf.options
@@ -632,7 +614,7 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
     nd = len(sweeper.devices)
     batch = o["batch_size"]
     if batch == "auto":
-        batch = auto_batch_size(sweeper.setup, sweeper.n_points, sweeper.curve_every, sweeper.gradients, nd)
+        batch = auto_batch_size(sweeper.setup, sweeper.n_record, sweeper.curve_every, sweeper.gradients, nd)
     if result is None:
         result = empty_result(sweeper, table, batch)
     attrs = {
@@ -666,10 +648,10 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
 def plot_sweep(result: SweepResult, path: str, scales: dict | None = None,
                metrics: Sequence[str] = ("ucs_mpa", "young_gpa", "poisson", "peak_strain")):
     """Each metric against each parameter (sound members; failed ones counted in the title)."""
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (optional extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
     names = list(result.parameters)
     ok = result.status == 0

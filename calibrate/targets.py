@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bpmjax.core.errors import InputError
 from bpmjax.scenes.metrics import ucs_metrics
 
 __all__ = [
@@ -75,7 +76,7 @@ LATERAL_PCT = "lateral_strain_percent"
 COLUMNS = (STRAIN, STRAIN_PCT, STRESS, LATERAL, LATERAL_PCT)
 
 
-class TargetError(ValueError):
+class TargetError(InputError):
     """Bad calibration-target input; the message names the file (and line or key) and the fix."""
 
 

@@ -1,4 +1,4 @@
-"""Beam physics against closed forms and autodiff (PHYSICS.md, "Verification cases")."""
+"""Beam physics against closed forms and autodiff (docs/physics.md, "Verification cases with closed forms")."""
 import jax
 import jax.numpy as jnp
 import numpy as np

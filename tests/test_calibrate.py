@@ -8,7 +8,7 @@ import pytest
 
 from bpmjax.packing.specimen import pack
 from bpmjax.scenes.ucs import load_config
-from calibrate.cli import DEFAULT_CONFIG
+from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import FitOptions, Fitter
 from calibrate.simulator import to_physical, to_unconstrained
 from calibrate.targets import SummaryTargets
@@ -51,10 +51,10 @@ def test_similarity_stress_scales_exactly_with_beam_modulus(specimen):
     curve = jax.jit(prob.curve)
     a = curve({**base, "youngs_modulus": jnp.asarray(e0)})
     b = curve({**base, "youngs_modulus": jnp.asarray(3.0 * e0)})
-    assert float(jnp.max(a["stress"])) > 0
-    np.testing.assert_allclose(np.asarray(b["stress"]) / 3.0, np.asarray(a["stress"]), rtol=1e-9, atol=1e-9)
+    assert float(jnp.max(a["axial_stress_MPa"])) > 0
+    np.testing.assert_allclose(np.asarray(b["axial_stress_MPa"]) / 3.0, np.asarray(a["axial_stress_MPa"]), rtol=1e-9, atol=1e-9)
     # Poisson's ratio (lateral strain) does not depend on the modulus at all
-    np.testing.assert_allclose(np.asarray(b["lateral"]), np.asarray(a["lateral"]), rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(b["lateral_strain"]), np.asarray(a["lateral_strain"]), rtol=1e-9, atol=1e-15)
 
 
 def test_loss_gradient_matches_finite_differences(specimen):
@@ -169,3 +169,88 @@ def test_summary_targets_of_a_shipped_rock(medium, tmp_path):
     for key in ("young_gpa", "ucs_mpa"):
         assert abs(summary["metrics"][key]["relative_error"]) <= 0.03, (key, summary["metrics"][key])
     assert summary["converged"]
+
+
+def _parabola_curve(n=160):
+    """A synthetic UCS curve: sigma = E eps (1 - eps / (2 eps_p)) to the peak, then a brittle drop.
+    Its secant at 50 % (0.854 E) and tangent at 50 % (0.707 E) differ by 17 %."""
+    young, eps_p = 40e3, 4e-3  # MPa, 1
+    strain = np.linspace(0.0, 1.5 * eps_p, n + 1)[1:]
+    rise = young * strain * (1.0 - strain / (2.0 * eps_p))
+    drop = 0.5 * young * eps_p * (1.0 - 4.0 * (strain - eps_p) / eps_p)
+    stress = np.maximum(np.where(strain <= eps_p, rise, drop), 0.0)
+    return strain, stress, -0.2 * strain
+
+
+def test_soft_secant_modulus_matches_the_hard_definition():
+    """soft_metrics' secant (weighted mean of stress/strain over the Gaussian window around 50 % of
+    the softmax peak) against bpmjax.scenes.metrics' secant (sigma_50 / eps_50, first crossing)."""
+    from bpmjax.scenes.metrics import ucs_metrics
+    from calibrate.fit import soft_metrics
+
+    strain, stress, lateral = _parabola_curve()
+    hard = ucs_metrics(strain, stress, lateral)
+    soft = soft_metrics(jnp.asarray(strain), jnp.asarray(stress), jnp.asarray(lateral))
+    assert abs(hard["young_tangent"] / hard["young_secant"] - 1.0) > 0.1  # the two kinds really differ here
+    assert float(soft["young_secant"]) == pytest.approx(hard["young_secant"], rel=0.02)
+    assert float(soft["young"]) == pytest.approx(hard["young_tangent"], rel=0.03)
+    # differentiable, with a finite derivative (stress scaled by c: the secant scales by c)
+    d = jax.grad(lambda c: soft_metrics(jnp.asarray(strain), c * jnp.asarray(stress), jnp.asarray(lateral))["young_secant"])(1.0)
+    assert float(d) == pytest.approx(float(soft["young_secant"]), rel=1e-6)
+
+
+def test_young_kind_picks_the_modulus_judged(specimen):
+    summary = {"young_gpa": 40.0, "young_secant_gpa": 36.0, "ucs_mpa": 150.0, "poisson": 0.2, "peak_strain": 4e-3}
+    tangent = fitter(specimen, SummaryTargets(young_gpa=40.0, ucs_mpa=150.0))
+    secant = fitter(specimen, SummaryTargets(young_gpa=40.0, ucs_mpa=150.0, young_kind="secant"))
+    assert tangent.achieved(summary, "young_gpa") == 40.0 and secant.achieved(summary, "young_gpa") == 36.0
+    assert tangent.within_tolerance(summary) and not secant.within_tolerance(summary)
+
+
+def test_fit_state_round_trips_whole(specimen, tmp_path):
+    """save_state / load_state: every field of the FitState comes back, the optax state in its tree."""
+    import optax
+
+    from calibrate.fit import FitState, initial_state, load_state, save_state
+
+    f = fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0))
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.1))
+    u = jnp.asarray([0.3, -1.2])
+    opt_state = opt.update(jnp.asarray([0.5, 0.25]), opt.init(u))[1]
+    state = initial_state(f.values)._replace(
+        reachable={"poisson": [0.1, 0.2]}, history=[{"iteration": 1, "loss": 0.5}], iteration=1, simulations=4,
+        forward_equivalents=3.5, scale_history=[{"run": 1, "young_gpa": 49.0}], bias=[1.01, 0.98],
+        problem_values=dict(f.values), e_corr=1.02, forward_seconds=0.25, u=np.asarray(u), opt_state=opt_state,
+        stage="gradient", converged=False)
+    path = str(tmp_path / "fit_state.npz")
+    save_state(path, state)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fit_state.npz"]  # the temporary file is gone
+    back = load_state(path, opt_template=opt.init(u))
+    assert isinstance(back, FitState)
+    for name in FitState._fields:
+        if name not in ("u", "opt_state"):
+            assert getattr(back, name) == getattr(state, name), name
+    np.testing.assert_array_equal(back.u, np.asarray(u))
+    assert jax.tree_util.tree_structure(back.opt_state) == jax.tree_util.tree_structure(opt_state)
+    for a, b in zip(jax.tree_util.tree_leaves(back.opt_state), jax.tree_util.tree_leaves(opt_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    save_state(str(tmp_path / "fresh.npz"), initial_state(f.values))
+    assert load_state(str(tmp_path / "fresh.npz")) == initial_state(f.values)  # u and the optax state: None
+
+
+def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path):
+    """young_kind = "secant": the scaling stage, the tolerance and the report use the hard run's
+    secant modulus (young_secant_gpa), not its tangent (young_gpa)."""
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, young_kind="secant")
+    f = fitter(specimen, targets, iterations=0, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    summary, params, final = f.run(str(tmp_path), progress=False)
+    e = summary["metrics"]["young_gpa"]
+    s = final.summary
+    assert e["kind"] == "secant"
+    assert e["achieved"] == s["young_secant_gpa"]
+    assert e["relative_error"] == pytest.approx(s["young_secant_gpa"] / 50.0 - 1.0)
+    assert abs(s["young_gpa"] / s["young_secant_gpa"] - 1.0) > 1e-3  # the two moduli differ on this specimen
+    runs = summary["scale_runs"]
+    assert runs and runs[-1]["young_secant_gpa"] == pytest.approx(s["young_secant_gpa"], rel=1e-6)
+    # the scaling steered the secant modulus onto its target
+    assert abs(e["relative_error"]) <= e["tolerance"], summary

@@ -18,7 +18,7 @@ from bpmjax.host import runner
 from bpmjax.core.build import Group, build_model, make_params
 from bpmjax.contacts.stage import critical_time_step, make_contact_params, make_wall_params
 from bpmjax.contacts.hertz import effective_moduli
-from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.errors import Error
 
 # engine.init evaluated eagerly dispatches the neighbour build op by op (seconds);
 # jitted it compiles once per model.
@@ -331,7 +331,7 @@ def test_overflow_grows_the_list_and_reruns_to_the_same_state(clouds):
     s, overflowed = s0, False
     for _ in range(CLOUD_STEPS // CLOUD_CHUNK):
         s, meas = engine.advance(tight_model, p, s, CLOUD_CHUNK)
-        if int(s.error) & ERR_NEIGHBOUR_OVERFLOW:
+        if int(s.error) & Error.NEIGHBOUR_OVERFLOW:
             overflowed = True
             break
     assert overflowed

@@ -4,7 +4,6 @@ Each case states its pass criterion and where the number comes from.  One model 
 scenario (module fixtures) so that each compiles once.
 """
 import json
-import os
 
 import h5py
 import jax
@@ -16,11 +15,10 @@ from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import engine
 from bpmjax.host import runner
 from bpmjax.packing.bonding import bond_pairs
-from bpmjax.core.build import Group, build_model, check_overlaps, make_params
+from bpmjax.core.build import build_model, check_overlaps, make_params
 from bpmjax.cli import main
 from bpmjax.contacts.stage import make_contact_params, make_wall_params
-from bpmjax.core.errors import SimulationError
-from bpmjax.core.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN
+from bpmjax.core.errors import Error, SimulationError
 from bpmjax.io.scene import SceneError, build_scene, parse_scene
 from bpmjax.core.timestep import TimeStepError, choose_time_step, critical_time_step
 from helpers import jittered_block
@@ -98,7 +96,7 @@ def test_11_critical_step_is_refused_or_stopped(free_block):
     with pytest.raises(SimulationError) as err:
         runner.run(model, params._replace(dt=jnp.asarray(1.1 * crit)), state, 6000, 1000, critical_time_step=crit)
     msg = str(err.value)
-    assert err.value.code & (ERR_NAN | ERR_ENERGY_GROWTH)
+    assert err.value.code & (Error.NAN | Error.ENERGY_GROWTH)
     assert f"stopped at step {err.value.step}" in msg and "1.1 x the critical step" in msg, msg
     assert err.value.result.steps < 6000
 
@@ -319,10 +317,7 @@ def test_ucs_at_ten_times_the_default_speed_fails_the_quasi_static_check(tmp_pat
     # stop soon after the peak: the check looks at the pre-peak curve only
     cfg.write_text(f"[platens]\nspeed = {speed}\n[loading]\nstop_fraction = 0.95\n")
     out = tmp_path / "ucs"
-    try:
-        assert main(["ucs", "--config", str(cfg), "--out", str(out), "--quiet"]) == 4
-    finally:
-        jax.config.update("jax_enable_x64", True)  # the command chose float32 globally; the suite runs with x64 (conftest)
+    assert main(["ucs", "--config", str(cfg), "--out", str(out), "--quiet"]) == 4
     err = capsys.readouterr().err
     assert "too fast for a quasi-static test" in err and "--allow-dynamic" in err
     s = json.loads((out / "summary.json").read_text())
@@ -428,7 +423,7 @@ def test_detector_stops_with_step_quantity_cause_and_keeps_the_output(chain_scen
     step = 30 if name == "domain" else 21
     msg = str(err.value)
     assert err.value.step == step and err.value.quantity == quantity and f"stopped at step {step}" in msg, msg
-    assert err.value.code == (ERR_DOMAIN if name == "domain" else ERR_ENERGY_GROWTH)
+    assert err.value.code == (Error.DOMAIN if name == "domain" else Error.ENERGY_GROWTH)
     for w in words:
         assert w in msg, msg
     assert err.value.result.steps == 20

@@ -6,13 +6,11 @@ import sys
 import textwrap
 
 import h5py
-import jax
 import numpy as np
 import pytest
 
-from bpmjax.core.model import ERR_NAN
+from bpmjax.core.errors import Error
 from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
-from calibrate.simulator import UCSProblem
 from calibrate.sweep import Range, Sweeper, design, read_sweep_file, run_members, run_sweep_file
 from bpmjax.io.scene import SceneError
 
@@ -58,23 +56,38 @@ def batched(sweeper):
     return run_members(sweeper, MEMBERS, np.arange(4), BATCH)
 
 
-def test_batched_equals_one_by_one(setup, sweeper, batched):
-    """Each member of the batch equals the same UCS run alone (unbatched, no shared rebuild), float64."""
-    prob = UCSProblem(setup[0], sweeper.n_points, sweeper.curve_every)
-    single = jax.jit(prob.curve)
+def test_member_equals_the_ucs_command_of_the_same_parameters(setup, batched, tmp_path):
+    """Two roads to one number: each sweep member against ``bpmjax ucs`` run with the member's
+    parameters written into its config file (float64: equal to round-off, breaking beams included)."""
+    from bpmjax.cli import main
+    from bpmjax.packing.specimen import write_specimen
+
+    base, d = setup
+    write_specimen(tmp_path / "spec.h5", load_specimen(load_config(str(d / "ucs.toml"))))
+    dt = float(base.params.dt)
     assert np.all(batched.status == 0), batched.messages
     assert np.nanmax(batched.curves["broken_beams"]) > 0  # the members do break beams: not only the elastic part
     for i in range(4):
-        out = single({k: MEMBERS[k][i] for k in NAMES})
-        stress = np.asarray(out["stress"])
-        strain = prob.strain_grid() * MEMBERS["time_step_factor"][i]
-        ref = np.interp(batched.strain, strain, stress, right=np.nan)
-        scale = np.max(np.abs(stress))
-        np.testing.assert_allclose(batched.curves["axial_stress_MPa"][i], ref, rtol=0, atol=1e-9 * scale, equal_nan=True)
+        factor, threshold = float(MEMBERS["time_step_factor"][i]), float(MEMBERS["strain_threshold"][i])
+        cfg = tmp_path / f"member{i}.toml"
+        # the member's time step, its threshold, and the strain its fixed-length run covers
+        cfg.write_text(UCS_TOML + f"dt = {dt * factor!r}\n[beams]\nstrain_threshold = {threshold!r}\n"
+                       f"[loading]\nstrain_limit = {STRAIN_END * factor!r}\n")
+        out = tmp_path / f"out{i}"
+        code = main(["ucs", "--config", str(cfg), "--specimen", str(tmp_path / "spec.h5"), "--out", str(out),
+                     "--quiet", "--allow-dynamic"])
+        assert code == 0
+        summary = json.loads((out / "summary.json").read_text())
+        for key in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain", "broken_fraction"):
+            assert batched.metrics[key][i] == pytest.approx(summary[key], rel=1e-9, abs=1e-12), (i, key)
+        curve = np.genfromtxt(out / "curve.csv", delimiter=",", names=True)
+        single = np.interp(batched.strain, curve["axial_strain"], curve["axial_stress_MPa"], left=np.nan, right=np.nan)
+        both = np.isfinite(single) & np.isfinite(batched.curves["axial_stress_MPa"][i])
+        assert both.sum() >= 3
+        # curve.csv carries 9 significant digits
+        np.testing.assert_allclose(batched.curves["axial_stress_MPa"][i][both], single[both], rtol=2e-8)
     # a member with a smaller time step covers less strain: NaN past its end, never extrapolated
     assert np.isnan(batched.curves["axial_stress_MPa"][3][-1]) and np.isfinite(batched.curves["axial_stress_MPa"][0][-1])
-    # metrics are the UCS scene's own (bpmjax.ucs.summarize) on each member's curve
-    assert np.all(np.isfinite(batched.metrics["ucs_mpa"])) and np.all(batched.metrics["ucs_mpa"] > 0)
 
 
 def test_unstable_member_is_flagged_and_isolated(sweeper, batched):
@@ -82,7 +95,7 @@ def test_unstable_member_is_flagged_and_isolated(sweeper, batched):
     bad = {k: v.copy() for k, v in MEMBERS.items()}
     bad["time_step_factor"][1] = 4.0
     res = run_members(sweeper, bad, np.arange(4), BATCH)
-    assert res.status[1] & ERR_NAN, res.messages[1]
+    assert res.status[1] & Error.NAN, res.messages[1]
     assert "NaN" in res.messages[1] and "time step" in res.messages[1]
     assert np.isnan(res.metrics["ucs_mpa"][1])
     for i in (0, 2, 3):
@@ -208,7 +221,7 @@ def test_sweep_file_errors_name_the_key(tmp_path, body, match):
 
 
 def test_shipped_sweep_file_is_valid():
-    from calibrate.cli import DEFAULT_SWEEP
+    from calibrate.defaults import DEFAULT_SWEEP
 
     sf = read_sweep_file(DEFAULT_SWEEP)
     t = sf.table()
@@ -253,9 +266,9 @@ def test_two_processes_equal_single_process(setup, batched, tmp_path):
 def test_metrics_stop_where_a_single_ucs_run_stops():
     """A fixed-length member that fails, drops and re-hardens: the metrics use the curve up to the UCS
     scene's stop criterion (first point with broken beams below stop_fraction x the peak so far)."""
-    from calibrate.sweep import _stop_index
+    from bpmjax.scenes.ucs import stop_index
 
     sig = np.array([10.0, 50.0, 100.0, 120.0, 80.0, 60.0, 90.0, 150.0])
     broken = np.array([0, 0, 1, 5, 20, 30, 31, 32], float)
-    assert _stop_index({"axial_stress_MPa": sig, "broken_beams": broken}, 0.6) == 5  # 60 < 0.6 x 120 is false at 4
-    assert _stop_index({"axial_stress_MPa": sig, "broken_beams": broken * 0}, 0.6) == len(sig) - 1  # nothing broke
+    assert stop_index({"axial_stress_MPa": sig, "broken_beams": broken}, 0.6) == 5  # 60 < 0.6 x 120 is false at 4
+    assert stop_index({"axial_stress_MPa": sig, "broken_beams": broken * 0}, 0.6) == len(sig) - 1  # nothing broke

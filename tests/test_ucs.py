@@ -55,7 +55,7 @@ def test_small_specimen_goes_through_peak_to_softening(specimen, base):
     fit = np.polyfit(x, y, 1)
     r2 = 1 - np.sum((y - np.polyval(fit, x)) ** 2) / np.sum((y - y.mean()) ** 2)
     assert r2 > 0.99
-    # E within the order of magnitude of the affine estimate (PHYSICS.md)
+    # E within the order of magnitude of the affine estimate (docs/physics.md)
     cfg = base.setup.config
     eb, beta = cfg["beams"]["youngs_modulus"], cfg["beams"]["diameter_ratio"]
     x0 = np.asarray(specimen.positions)
@@ -191,3 +191,17 @@ def test_shipped_default_specimen_is_the_default_packing():
     assert fresh.attrs["volume_fraction"] == pytest.approx(shipped.attrs["volume_fraction"], abs=0.01)
     assert fresh.coordination == pytest.approx(shipped.coordination, rel=0.05)
     assert load_specimen(load_config()).n_spheres == shipped.n_spheres
+
+
+def test_sweep_member_agrees_with_the_single_run_in_float32(base):
+    """Two roads in float32: a sweep member with the single run's own parameters against that run
+    (the batched, traced record vs the host loop): UCS, peak strain and E within 0.3 %."""
+    from calibrate.sweep import Sweeper, run_members
+
+    setup = base.setup
+    threshold = float(setup.config["beams"]["strain_threshold"])
+    sweeper = Sweeper(setup, ["strain_threshold"], setup.config["loading"]["strain_limit"], n_points=20)
+    res = run_members(sweeper, {"strain_threshold": np.array([threshold])}, np.arange(1), 1)
+    assert res.status[0] == 0, res.messages[0]
+    for key in ("ucs_mpa", "peak_strain", "young_gpa"):
+        assert res.metrics[key][0] == pytest.approx(base.summary[key], rel=3e-3), key

@@ -3,7 +3,7 @@
 The contact law is the "Hertz-Mindlin (no slip)" model of EDEM and LIGGGHTS
 (``model hertz``, ``tangential history``), after Tsuji, Tanaka & Ishida, Powder
 Technol. 71 (1992) 239 for the damping and Mindlin (1949) for the tangential
-stiffness; see PHYSICS.md, "Contacts".  For a contact of effective modulus E*,
+stiffness; see docs/physics.md, "Contacts".  For a contact of effective modulus E*,
 shear modulus G*, radius R*, mass m* and overlap delta:
 
 - normal, on j along n (n from i to j):
@@ -18,7 +18,7 @@ shear modulus G*, radius R*, mass m* and overlap delta:
   so that it alone carries it, ``xi = -F_t/S_t`` (no damping while sliding, as in
   LIGGGHTS).  ``xi`` is zeroed when the contact opens.
 - torques: the force acts at the middle of the overlap, a lever ``l = R - delta/2``
-  from each centre (the LAMMPS granular convention).  PHYSICS.md writes ``R_i``;
+  from each centre (the LAMMPS granular convention).  docs/physics.md writes ``R_i``;
   the middle of the overlap is used instead because the two levers then add up to
   the centre distance, so pair loads conserve angular momentum exactly.
 - elastic energy: ``8/15 E* sqrt(R*) delta^2.5 + 1/2 S_t |xi|^2``.
@@ -71,7 +71,7 @@ class ContactLoad(NamedTuple):
 
 
 def effective_moduli(e_i, nu_i, e_j, nu_j):
-    """(E*, G*) in Pa of two materials (PHYSICS.md); broadcasts.
+    """(E*, G*) in Pa of two materials (docs/physics.md); broadcasts.
 
     A rigid body is ``E = inf``.
     """

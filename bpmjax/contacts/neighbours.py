@@ -47,6 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bpmjax.core.errors import InputError
+
 PAIR_OVERFLOW = 1
 CELL_OVERFLOW = 2
 CELL_TOO_SMALL = 4
@@ -182,7 +184,8 @@ def allocate(positions, radii, skin: float, capacity_factor: float = 1.5,
     if x.ndim != 2 or x.shape[1] != 3 or r.shape != (x.shape[0],):
         raise ValueError(f"positions must be (N,3) and radii (N,), got {x.shape} and {r.shape}")
     if skin < 0 or capacity_factor < 1:
-        raise ValueError(f"need skin >= 0 and capacity_factor >= 1, got {skin}, {capacity_factor}")
+        raise InputError(f"[contacts] skin must be >= 0 (m) and capacity_factor >= 1, got skin = {skin!r}, "
+                         f"capacity_factor = {capacity_factor!r}")
     n = x.shape[0]
     # a few float32 ulps of margin, so that 2*max(r) + skin never rounds above it
     cell_size = (2.0 * float(r.max()) + float(skin)) * (1.0 + 1e-6)

@@ -18,7 +18,7 @@ import numpy as np
 from bpmjax.contacts import hertz, neighbours
 from bpmjax.contacts.hertz import ContactParams
 from bpmjax.contacts.walls import WallParams, wall_forces
-from bpmjax.core.model import ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.errors import Error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,7 +86,7 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
             active = valid
         f, t, history, e = hertz.contact_forces(nl.pairs, active, x, v, w, topo.radius, mass, history, params.contact, params.dt)
         force, torque, energy = force + f, torque + t, energy + e
-        error = jnp.where(nl.overflow != 0, ERR_NEIGHBOUR_OVERFLOW, 0).astype(jnp.int32)
+        error = jnp.where(nl.overflow != 0, int(Error.NEIGHBOUR_OVERFLOW), 0).astype(jnp.int32)
         cstate = cstate._replace(neighbours=nl, history=history)
     if spec.n_walls:
         f, t, reaction, wh, e = wall_forces(

@@ -1,6 +1,6 @@
 """Co-rotational Euler–Bernoulli beams between spheres, and their breakage.
 
-Kinematics (PHYSICS.md, "Beams"): chord n = (x_j - x_i)/L, axial strain
+Kinematics (docs/physics.md): chord n = (x_j - x_i)/L, axial strain
 eps = (L - L0)/L0, end rotations theta_k = rotation vector taking n to the end
 tangent t_k = R(q_k) a_k (a_k: the reference chord stored in body frame k), and
 twist phi = signed angle about n between the two ends' perpendiculars after each
@@ -150,12 +150,10 @@ def effective_damage(spec, damage):
     "straight_through": the stored damage S is the soft model's running max of
     sigmoid((p - 1)/tau); S >= 1/2 exactly when p has reached 1 (sigmoid is monotone), so
     (S >= 1/2) is the hard model's broken mask, and adding S - stop_gradient(S) (zero)
-    gives it the soft model's derivative. Two designs measured and dropped on the default
-    calibration problem (412 spheres): a stored hard mask with max(D, hard + s - sg(s))
-    lost the gradient (a broken beam ties at 1 and max halves the cotangent every step;
-    the fit's loss did not move in 5 Adam iterations), and D + (1 - sg(D)) (hard + s - sg(s)) summed the smooth
-    step's derivative over every step, a backward pass with no forward counterpart that
-    blew up (d stress/d log E 6418 where the exact value is the stress, 7.06 MPa, then NaN).
+    gives it the soft model's derivative. Two other designs were tried and dropped (docs/design.md):
+    a stored hard mask with max(D, hard + s - sg(s)) loses the gradient (a broken beam ties at 1
+    and max halves the cotangent every step), and D + (1 - sg(D)) (hard + s - sg(s)) sums the
+    smooth step's derivative over every step, a backward pass with no forward counterpart.
     """
     if spec.breakage == "straight_through":
         return (damage >= 0.5).astype(damage.dtype) + (damage - jax.lax.stop_gradient(damage))

@@ -10,6 +10,7 @@ from typing import Sequence
 import jax.numpy as jnp
 import numpy as np
 
+from bpmjax.core.errors import InputError
 from bpmjax.core.model import Model, Params, Spec, Topology, material_array
 
 
@@ -48,17 +49,17 @@ def build_topology(positions, radii, beam_pairs, particle_material=None, groups=
     n = len(x)
     pairs = np.asarray(beam_pairs, np.int64).reshape(-1, 2)
     if len(pairs) and (pairs.min() < 0 or pairs.max() >= n):
-        raise ValueError(f"beam pairs must index particles 0..{n - 1}; got indices {pairs.min()}..{pairs.max()}")
+        raise InputError(f"beam pairs must index particles 0..{n - 1}; got indices {pairs.min()}..{pairs.max()}")
     if np.any(pairs[:, 0] == pairs[:, 1]):
         k = int(np.nonzero(pairs[:, 0] == pairs[:, 1])[0][0])
-        raise ValueError(f"beam {k} joins particle {pairs[k, 0]} to itself")
+        raise InputError(f"beam {k} joins particle {pairs[k, 0]} to itself")
     mat = np.zeros(n, np.int32) if particle_material is None else np.asarray(particle_material, np.int32)
     i, j = pairs[:, 0], pairs[:, 1]
     chord = x[j] - x[i]
     length = np.linalg.norm(chord, axis=1)
     if np.any(length <= 0):
         k = int(np.nonzero(length <= 0)[0][0])
-        raise ValueError(f"beam {k} joins coincident particles {i[k]} and {j[k]}")
+        raise InputError(f"beam {k} joins coincident particles {i[k]} and {j[k]}")
     n0 = chord / length[:, None] if len(pairs) else np.zeros((0, 3))
     e0 = _perpendicular(n0) if len(pairs) else np.zeros((0, 3))
     rng = np.random.default_rng(seed)
@@ -73,11 +74,11 @@ def build_topology(positions, radii, beam_pairs, particle_material=None, groups=
     for k, g in enumerate(groups):
         idx = np.asarray(g.indices, np.int64)
         if len(idx) and (idx.min() < 0 or idx.max() >= n):
-            raise ValueError(f"group {g.name!r}: indices must lie in 0..{n - 1}")
+            raise InputError(f"group {g.name!r}: indices must lie in 0..{n - 1}")
         taken = idx[group[idx] != g_count]
         if len(taken):
             other = groups[group[taken[0]]].name
-            raise ValueError(f"group {g.name!r}: particle {taken[0]} already belongs to group {other!r}")
+            raise InputError(f"group {g.name!r}: particle {taken[0]} already belongs to group {other!r}")
         group[idx] = k
         fixed[k] = bool(g.fixed)
         vset[k] = g.velocity is not None
@@ -140,7 +141,7 @@ def check_overlaps(positions, radii, min_separation: float = MIN_SEPARATION):
         f"{int(i[k])} and {int(j[k])} (distance {d[k]:.4g} m, radius sum {r[i[k]] + r[j[k]]:.4g} m)" for k in bad[:5]
     )
     more = f" and {len(bad) - 5} more" if len(bad) > 5 else ""
-    raise ValueError(
+    raise InputError(
         f"{len(bad)} pairs of particles are near-coincident (centre distance below {min_separation:g} x their "
         f"radius sum): {shown}{more}; move or remove one particle of each pair (or repack the specimen)"
     )
@@ -186,7 +187,7 @@ def make_params(
             if val is not None:
                 val = np.asarray(val, np.float64)
                 if val.shape != (3,):
-                    raise ValueError(f"group {g.name!r}: {attr} must be a 3-vector, got {val.tolist()}")
+                    raise InputError(f"group {g.name!r}: {attr} must be a 3-vector, got {val.tolist()}")
                 rows[k] = val
         return jnp.asarray(rows, dt_)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,8 @@ import jax.numpy as jnp
 from bpmjax.core import beams
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import quaternion as quat
-from bpmjax.core.model import ERR_NAN, Measure, State
+from bpmjax.core.errors import Error
+from bpmjax.core.model import Measure, State
 
 
 # ---------------------------------------------------------------- particle constants
@@ -50,30 +52,52 @@ def _prescribe(spec, params, topo, v, w):
 
 
 # ---------------------------------------------------------------- loads
-def internal_loads(model, params, state, position, quaternion, velocity, angular_velocity):
-    """All interaction loads at a configuration.
+class InternalLoads(NamedTuple):
+    """The interaction loads at a configuration (``internal_loads``)."""
 
-    Returns (force, torque, damage, beam_energy, contact_energy, contact_state,
-    contact_dissipation_power, wall_force) — the contact entries are zero/None
-    when the spec has no contacts.
-    """
+    force: Any  # (N,3) N, beams + contacts + walls
+    torque: Any  # (N,3) N m
+    damage: Any  # (B,) beam damage after this evaluation (breakage applied)
+    beam_energy: Any  # () J
+    contact_energy: Any  # () J, 0 without contacts
+    contact: Any  # contacts.ContactState (updated tangential history), None without contacts
+    wall_force: Any  # (W,3) N, reaction on each wall; (0,3) without walls
+    error: Any  # () int32 error bits set by the stages (Error.NEIGHBOUR_OVERFLOW), 0 without contacts
+
+
+class Loads(NamedTuple):
+    """Total loads at a configuration and their parts (``_total_loads``)."""
+
+    force: Any  # (N,3) N, internal + applied + damping: what the kick uses
+    torque: Any  # (N,3) N m
+    internal: InternalLoads
+    applied_force: Any  # (N,3) N, group loads + gravity; None when the spec has neither
+    applied_torque: Any  # (N,3) N m, group torques; None when absent
+    damping_force: Any  # (N,3) N, local + viscous damping (zero when off)
+    damping_torque: Any  # (N,3) N m
+
+
+def internal_loads(model, params, state, position, quaternion, velocity, angular_velocity) -> InternalLoads:
+    """All interaction loads at a configuration (beams, then contacts and walls when the spec has them)."""
     spec, topo = model.spec, model.topology
     dtype = position.dtype
     n = position.shape[0]
-    if spec.n_beams > 0:
-        force, torque, damage, e_beam = beams.loads(spec, params, topo, position, quaternion, state.damage)
-    else:
-        force = jnp.zeros((n, 3), dtype)
-        torque = jnp.zeros((n, 3), dtype)
-        damage, e_beam = state.damage, jnp.zeros((), dtype)
-    zero = jnp.zeros((), dtype)
+    with jax.named_scope("beams"):
+        if spec.n_beams > 0:
+            force, torque, damage, e_beam = beams.loads(spec, params, topo, position, quaternion, state.damage)
+        else:
+            force = jnp.zeros((n, 3), dtype)
+            torque = jnp.zeros((n, 3), dtype)
+            damage, e_beam = state.damage, jnp.zeros((), dtype)
     if spec.contacts is None:
-        return force, torque, damage, e_beam, zero, state.contact, zero, jnp.zeros((spec.n_walls, 3), dtype), 0
-    mass, _ = particle_mass(params, topo)
-    fc, tc, cstate, e_c, reaction, err = contact_stage.loads(
-        model, params, state.contact, state.wall_position, position, velocity, angular_velocity, mass, damage
-    )
-    return force + fc, torque + tc, damage, e_beam, e_c, cstate, zero, reaction, err
+        zero = jnp.zeros((), dtype)
+        return InternalLoads(force, torque, damage, e_beam, zero, state.contact, jnp.zeros((spec.n_walls, 3), dtype), 0)
+    with jax.named_scope("contacts"):
+        mass, _ = particle_mass(params, topo)
+        fc, tc, cstate, e_c, reaction, err = contact_stage.loads(
+            model, params, state.contact, state.wall_position, position, velocity, angular_velocity, mass, damage
+        )
+        return InternalLoads(force + fc, torque + tc, damage, e_beam, e_c, cstate, reaction, err)
 
 
 def _applied_loads(spec, params, topo, mass, position):
@@ -103,33 +127,17 @@ def _damping(spec, params, force, torque, v, w, mass, inertia):
     return fd, td
 
 
-def _total_loads(model, params, state, x, q, v, w, mass, inertia):
-    """Internal + applied + damping loads, and the bookkeeping that goes with them."""
+def _total_loads(model, params, state, x, q, v, w, mass, inertia) -> Loads:
+    """Internal + applied + damping loads, and the parts the energy bookkeeping needs."""
     spec, topo = model.spec, model.topology
-    f_int, t_int, damage, e_beam, e_contact, cstate, p_contact, wall_force, err = internal_loads(
-        model, params, state, x, q, v, w
-    )
-    f_app, t_app = _applied_loads(spec, params, topo, mass, x)
-    force = f_int if f_app is None else f_int + f_app
-    torque = t_int if t_app is None else t_int + t_app
-    f_damp, t_damp = _damping(spec, params, force, torque, v, w, mass, inertia)
-    return dict(
-        force=force + f_damp,
-        torque=torque + t_damp,
-        f_int=f_int,
-        f_app=f_app,
-        t_int=t_int,
-        t_app=t_app,
-        f_damp=f_damp,
-        t_damp=t_damp,
-        damage=damage,
-        e_beam=e_beam,
-        e_contact=e_contact,
-        contact=cstate,
-        p_contact=p_contact,
-        wall_force=wall_force,
-        error=err,
-    )
+    inner = internal_loads(model, params, state, x, q, v, w)
+    with jax.named_scope("applied"):
+        f_app, t_app = _applied_loads(spec, params, topo, mass, x)
+        force = inner.force if f_app is None else inner.force + f_app
+        torque = inner.torque if t_app is None else inner.torque + t_app
+    with jax.named_scope("damping"):
+        f_damp, t_damp = _damping(spec, params, force, torque, v, w, mass, inertia)
+        return Loads(force + f_damp, torque + t_damp, inner, f_app, t_app, f_damp, t_damp)
 
 
 # ---------------------------------------------------------------- init / step
@@ -183,7 +191,7 @@ def _init(model, params, position, velocity, angular_velocity, quaternion, damag
     # does not advance them by v*dt (a step that has not happened)
     at_rest = params._replace(dt=jnp.zeros_like(params.dt))
     tot = _total_loads(model, at_rest, state, position, state.quaternion, v, w, mass, inertia)
-    return state._replace(force=tot["force"], torque=tot["torque"], damage=tot["damage"], contact=tot["contact"])
+    return state._replace(force=tot.force, torque=tot.torque, damage=tot.internal.damage, contact=tot.internal.contact)
 
 
 _init_jit = jax.jit(_init)
@@ -222,55 +230,64 @@ def energies(model, params, state):
 
 
 def step(model, params, state):
-    """One velocity-Verlet step. Returns (new_state, Measure)."""
+    """One velocity-Verlet step. Returns (new_state, Measure).
+
+    Its stages carry ``jax.named_scope`` names (``integrate``, ``beams``, ``contacts``,
+    ``applied``, ``damping``, ``energy``, ``measure``), so profiles and HLO dumps show them.
+    """
     spec, topo = model.spec, model.topology
     dt = params.dt
     mass, inertia = particle_mass(params, topo)
-    # half kick with the loads of the current configuration
-    v = state.velocity + (0.5 * dt) * state.force / mass[:, None]
-    if spec.rotation:
-        w = state.angular_velocity + (0.5 * dt) * state.torque / inertia[:, None]
-    else:
-        w = state.angular_velocity
-    v, w = _prescribe(spec, params, topo, v, w)
-    # drift
-    x = state.position + dt * v
-    if spec.rotation:
-        q = quat.normalize(quat.multiply(quat.from_rotation_vector(w * dt), state.quaternion))
-    else:
-        q = state.quaternion
-    if spec.n_walls:
-        # the travel is accumulated apart from the reference point (see State.wall_travel)
-        travel = state.wall_travel + dt * params.walls.velocity
-        state = state._replace(wall_travel=travel, wall_position=(params.walls.point + travel).astype(x.dtype))
+    with jax.named_scope("integrate"):
+        # half kick with the loads of the current configuration
+        v = state.velocity + (0.5 * dt) * state.force / mass[:, None]
+        if spec.rotation:
+            w = state.angular_velocity + (0.5 * dt) * state.torque / inertia[:, None]
+        else:
+            w = state.angular_velocity
+        v, w = _prescribe(spec, params, topo, v, w)
+        # drift
+        x = state.position + dt * v
+        if spec.rotation:
+            q = quat.normalize(quat.multiply(quat.from_rotation_vector(w * dt), state.quaternion))
+        else:
+            q = state.quaternion
+        if spec.n_walls:
+            # the travel is accumulated apart from the reference point (see State.wall_travel)
+            travel = state.wall_travel + dt * params.walls.velocity
+            state = state._replace(wall_travel=travel, wall_position=(params.walls.point + travel).astype(x.dtype))
     # loads at the new configuration (damping sees the half-step velocity)
     tot = _total_loads(model, params, state, x, q, v, w, mass, inertia)
-    force, torque = tot["force"], tot["torque"]
-    v_new = v + (0.5 * dt) * force / mass[:, None]
-    w_new = w + (0.5 * dt) * torque / inertia[:, None] if spec.rotation else w
-    v_new, w_new = _prescribe(spec, params, topo, v_new, w_new)
+    inner = tot.internal
+    force, torque = tot.force, tot.torque
+    with jax.named_scope("integrate"):
+        v_new = v + (0.5 * dt) * force / mass[:, None]
+        w_new = w + (0.5 * dt) * torque / inertia[:, None] if spec.rotation else w
+        v_new, w_new = _prescribe(spec, params, topo, v_new, w_new)
 
-    # energy bookkeeping (midpoint rule, v and w at the half step)
-    power_damp = jnp.sum(tot["f_damp"] * v) + (jnp.sum(tot["t_damp"] * w) if spec.rotation else 0.0)
-    dissipated = state.dissipated - dt * power_damp + dt * tot["p_contact"]
-    # work of the constraints (reaction on held particles) and of applied loads
-    v_mid = 0.5 * (v + v_new)
-    p_ext = jnp.zeros((), x.dtype)
-    if spec.n_groups > 0:
-        fixed, vset, wset = _constraint_masks(spec, topo)
-        held_v = (vset & ~fixed)[:, None]
-        held_w = (wset & ~fixed)[:, None]
-        # the constraint supplies whatever keeps the velocity: minus the net load
-        p_ext = p_ext - jnp.sum(jnp.where(held_v, tot["force"] * v_mid, 0.0))
-        p_ext = p_ext - jnp.sum(jnp.where(held_w, tot["torque"] * w_new, 0.0))
-    if tot["f_app"] is not None:
-        p_ext = p_ext + jnp.sum(tot["f_app"] * v_mid)
-    if tot["t_app"] is not None and spec.rotation:
-        p_ext = p_ext + jnp.sum(tot["t_app"] * 0.5 * (w + w_new))
-    external_work = state.external_work + dt * p_ext
+    with jax.named_scope("energy"):
+        # energy bookkeeping (midpoint rule, v and w at the half step); contact damping is not
+        # book-kept (the host's energy check only flags growth, see host/runner.py)
+        power_damp = jnp.sum(tot.damping_force * v) + (jnp.sum(tot.damping_torque * w) if spec.rotation else 0.0)
+        dissipated = state.dissipated - dt * power_damp
+        # work of the constraints (reaction on held particles) and of applied loads
+        v_mid = 0.5 * (v + v_new)
+        p_ext = jnp.zeros((), x.dtype)
+        if spec.n_groups > 0:
+            fixed, vset, wset = _constraint_masks(spec, topo)
+            held_v = (vset & ~fixed)[:, None]
+            held_w = (wset & ~fixed)[:, None]
+            # the constraint supplies whatever keeps the velocity: minus the net load
+            p_ext = p_ext - jnp.sum(jnp.where(held_v, force * v_mid, 0.0))
+            p_ext = p_ext - jnp.sum(jnp.where(held_w, torque * w_new, 0.0))
+        if tot.applied_force is not None:
+            p_ext = p_ext + jnp.sum(tot.applied_force * v_mid)
+        if tot.applied_torque is not None and spec.rotation:
+            p_ext = p_ext + jnp.sum(tot.applied_torque * 0.5 * (w + w_new))
+        external_work = state.external_work + dt * p_ext
 
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(v_new))
-    error = state.error | jnp.where(finite, 0, ERR_NAN).astype(jnp.int32) | tot["error"]
+    error = state.error | jnp.where(finite, 0, int(Error.NAN)).astype(jnp.int32) | inner.error
     new = state._replace(
         position=x,
         quaternion=q,
@@ -278,29 +295,30 @@ def step(model, params, state):
         angular_velocity=w_new,
         force=force,
         torque=torque,
-        damage=tot["damage"],
+        damage=inner.damage,
         time=state.time + dt,
         step=state.step + 1,
         error=error,
         dissipated=dissipated,
         external_work=external_work,
-        contact=tot["contact"],
+        contact=inner.contact,
     )
-    broken = beams.broken_count(spec, new.damage) if spec.n_beams else jnp.zeros((), x.dtype)
-    measure = Measure(
-        time=new.time,
-        kinetic=kinetic_energy(params, topo, new),
-        beam_energy=tot["e_beam"],
-        contact_energy=tot["e_contact"],
-        broken=broken,
-        group_force=_group_sums(spec, topo, tot["f_int"]),
-        group_position=_group_centroids(spec, topo, x),
-        wall_force=tot["wall_force"],
-        wall_position=jnp.zeros((spec.n_walls, 3), x.dtype) if new.wall_position is None else new.wall_position,
-        dissipated=dissipated,
-        external_work=external_work,
-        error=error,
-    )
+    with jax.named_scope("measure"):
+        broken = beams.broken_count(spec, new.damage) if spec.n_beams else jnp.zeros((), x.dtype)
+        measure = Measure(
+            time=new.time,
+            kinetic=kinetic_energy(params, topo, new),
+            beam_energy=inner.beam_energy,
+            contact_energy=inner.contact_energy,
+            broken=broken,
+            group_force=_group_sums(spec, topo, inner.force),
+            group_position=_group_centroids(spec, topo, x),
+            wall_force=inner.wall_force,
+            wall_position=jnp.zeros((spec.n_walls, 3), x.dtype) if new.wall_position is None else new.wall_position,
+            dissipated=dissipated,
+            external_work=external_work,
+            error=error,
+        )
     return new, measure
 
 

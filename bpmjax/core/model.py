@@ -1,4 +1,4 @@
-"""The three kinds of data, kept apart (STYLE.md, item 1).
+"""The three kinds of data, kept apart (docs/design.md).
 
 * ``Spec`` – static and hashable: sizes, capacities and which physics is compiled
   in.  A change of ``Spec`` recompiles; nothing else does.
@@ -17,16 +17,14 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import Any, NamedTuple, Optional
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-# error bits set inside traced code, decoded once at the boundary (errors.py)
-ERR_NAN = 1
-ERR_NEIGHBOUR_OVERFLOW = 2
-ERR_ENERGY_GROWTH = 4
-ERR_DOMAIN = 8
+from bpmjax.core.errors import InputError
+
+# the error bits of State.error and their messages: bpmjax.core.errors.Error
 
 BREAKAGE_MODES = ("hard", "soft", "off", "straight_through")
 
@@ -53,9 +51,9 @@ class Spec:
 
     def __post_init__(self):
         if self.breakage not in BREAKAGE_MODES:
-            raise ValueError(f"breakage must be one of {BREAKAGE_MODES}, got {self.breakage!r}")
+            raise InputError(f"breakage must be one of {BREAKAGE_MODES}, got {self.breakage!r}")
         if self.precision not in ("float32", "float64"):
-            raise ValueError(f"precision must be 'float32' or 'float64', got {self.precision!r}")
+            raise InputError(f"precision must be 'float32' or 'float64', got {self.precision!r}")
 
     @property
     def dtype(self):
@@ -120,8 +118,8 @@ class State(NamedTuple):
     damage: Any  # (B,) 0 intact .. 1 broken (hard mode: exactly 0 or 1)
     time: Any  # () s
     step: Any  # () int32
-    error: Any  # () int32 bitmask of ERR_* codes
-    dissipated: Any  # () J, work done by damping and contact damping (energy balance)
+    error: Any  # () int32 bitmask of bpmjax.core.errors.Error bits
+    dissipated: Any  # () J, work done by local and viscous damping (energy balance; contact damping not book-kept)
     external_work: Any  # () J, work done by prescribed motion, loads and gravity
     contact: Any = None  # contacts.ContactState or None
     wall_position: Any = None  # (W,3) m, a point of each wall now (= walls.point + wall_travel)
@@ -163,7 +161,7 @@ def material_array(value, n_materials: int, name: str, dtype) -> Any:
     if arr.ndim == 0:
         return jnp.full((n_materials,), arr, dtype=dtype)
     if arr.shape != (n_materials,):
-        raise ValueError(
+        raise InputError(
             f"{name}: expected a scalar or a list of {n_materials} values (one per material tag), "
             f"got shape {tuple(arr.shape)}"
         )

@@ -33,12 +33,6 @@ def rotate(q, v):
     return v + w * t + jnp.cross(u, t)
 
 
-def rotate_inverse(q, v):
-    """R(q)^T v."""
-    conj = q * jnp.asarray([1.0, -1.0, -1.0, -1.0], q.dtype)
-    return rotate(conj, v)
-
-
 def _sinc_half_terms(angle2):
     """sin(a/2)/a and cos(a/2) for a^2 = angle2, with a Taylor branch near 0."""
     small = angle2 < 1e-8

@@ -36,9 +36,3 @@ def safe_sqrt(x):
     """sqrt(max(x, 0)) with a finite gradient at 0."""
     ok = x > 0
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
-
-
-def safe_pow(x, p):
-    """max(x, 0)**p for p > 0 with a finite gradient at 0 (e.g. Hertz delta**1.5)."""
-    ok = x > 0
-    return jnp.where(ok, jnp.where(ok, x, 1.0) ** p, 0.0)

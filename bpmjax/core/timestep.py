@@ -6,7 +6,9 @@ rotations) at the current state.  K is never formed: Hessian-vector products of
 the total beam energy (forward-over-reverse autodiff) feed SciPy's Lanczos solver
 (``scipy.sparse.linalg.eigsh``), so the estimate is exact up to the solver's
 tolerance rather than a Gershgorin bound (which is 2-4x pessimistic on random
-networks).  Fixed and prescribed particles are excluded (their mass counts as
+networks).  Lanczos starts from a fixed, seeded vector (``LANCZOS_SEED``), so the
+automatic time step is the same number, bit for bit, on every run.  Fixed and
+prescribed particles are excluded (their mass counts as
 infinite).  Contacts add their own limit (contacts issue) and the smaller wins.
 """
 from __future__ import annotations
@@ -18,10 +20,16 @@ from scipy.sparse.linalg import LinearOperator, eigsh
 
 from bpmjax.core import beams
 from bpmjax.core.engine import particle_mass
+from bpmjax.core.errors import InputError
 
 
-class TimeStepError(ValueError):
-    """A user time step above the critical one."""
+# seed of Lanczos' start vector: ARPACK's own random start continues one random stream per
+# process, so the n-th estimate of a session differed in its last digits from the first
+LANCZOS_SEED = 0
+
+
+class TimeStepError(InputError):
+    """A user time step that cannot be used (above the critical one, not positive, not "auto")."""
 
 
 def _free_dofs(model):
@@ -83,10 +91,11 @@ def beam_critical_time_step(model, params, state, tol: float = 1e-6) -> float:
         dense = np.stack([matvec(e) for e in np.eye(6 * n)], axis=1)
         lam = float(np.max(np.linalg.eigvalsh(0.5 * (dense + dense.T))))
     else:
-        lam = float(eigsh(op, k=1, which="LA", tol=tol, return_eigenvectors=False)[0])
+        v0 = np.random.default_rng(LANCZOS_SEED).uniform(-1.0, 1.0, 6 * n) * (inv_sqrt != 0)
+        lam = float(eigsh(op, k=1, which="LA", tol=tol, v0=v0, return_eigenvectors=False)[0])
     if lam <= 0:
         return float("inf")
-    return 2.0 / np.sqrt(lam)
+    return float(2.0 / np.sqrt(lam))
 
 
 def damping_factor(spec, params, omega_max: float) -> float:
@@ -116,7 +125,9 @@ def critical_time_step(model, params, state) -> dict:
     c = contact_stage.critical_time_step(model, params, state)
     if c is not None:
         raw["contacts"] = c
-    out = {k: v * damping_factor(model.spec, params, 2.0 / v if np.isfinite(v) else 0.0) for k, v in raw.items()}
+    # Python floats, not numpy float64 scalars: those are not weakly typed and would promote a
+    # float32 model's arrays to float64 under jax_enable_x64 (e.g. params.dt * 0 + dt)
+    out = {k: float(v * damping_factor(model.spec, params, 2.0 / v if np.isfinite(v) else 0.0)) for k, v in raw.items()}
     out["critical"] = min(out.values())
     return out
 
@@ -130,7 +141,7 @@ def choose_time_step(model, params, state, dt="auto", safety: float = 0.5) -> tu
             raise TimeStepError(f'dt must be a number of seconds or "auto", got {dt!r}')
         if not np.isfinite(limit):
             raise TimeStepError("dt = 'auto' needs something that vibrates (beams or contacts); give dt in seconds")
-        return safety * limit, crit
+        return float(safety * limit), crit
     dt = float(dt)
     if dt <= 0:
         raise TimeStepError(f"dt must be positive, got {dt:g} s")

@@ -3,16 +3,19 @@
 Each chunk is ``engine.advance`` (one ``lax.scan``) of ``output_every`` steps; after
 it the host checks the state and only then hands it to the writer:
 
-* **non-finite state** (``ERR_NAN``, set inside the step): a position or velocity is
+* **non-finite state** (``Error.NAN``, set inside the step): a position or velocity is
   NaN or infinite;
-* **energy growth** (``ERR_ENERGY_GROWTH``): the energy balance residual
+* **neighbour overflow** (``Error.NEIGHBOUR_OVERFLOW``, set inside the step): the contact
+  list is full; the runner grows it and reruns the chunk, at most ``MAX_REALLOCATIONS``
+  times per chunk;
+* **energy growth** (``Error.ENERGY_GROWTH``, host-only): the energy balance residual
   ``R = (kinetic + beam + contact energy) - external work + dissipated`` (external work
   includes the work of moving walls, computed here from their reactions) has grown
   since the first step by more than ``energy_tolerance`` x the energy scale of the run,
   the largest of |E|, |work| and dissipated seen so far.  Only growth is flagged:
   broken beams take their stored energy with them and contact damping is not
   book-kept, so both only lower ``R``;
-* **domain** (``ERR_DOMAIN``): a particle centre outside the box ``domain``.
+* **domain** (``Error.DOMAIN``, host-only): a particle centre outside the box ``domain``.
 
 A fault raises ``SimulationError`` once, naming the step, the quantity and the likely
 cause (time step, loading speed, overlapping input); ``err.result`` holds what was
@@ -30,8 +33,7 @@ import numpy as np
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import engine
 from bpmjax.contacts import neighbours
-from bpmjax.core.errors import SimulationError, describe
-from bpmjax.core.model import ERR_DOMAIN, ERR_ENERGY_GROWTH, ERR_NAN, ERR_NEIGHBOUR_OVERFLOW
+from bpmjax.core.errors import MAX_REALLOCATIONS, Error, SimulationError, describe  # MAX_REALLOCATIONS: also runner.MAX_REALLOCATIONS
 
 # The measured energy of velocity Verlet is not its conserved (shadow) energy H~: a mode of
 # frequency w stepped at dt swings between H~ and H~ / (1 - c), c = (w dt / 2)^2.  So in a
@@ -135,6 +137,17 @@ class _EnergyCheck:
         return k, dict(growth=float(growth[k]), scale=float(scale[k]), energy=float(e[k]), work=float(work[k]), dissipated=float(diss[k]))
 
 
+def _overflow_detail(model, reallocations: int) -> str:
+    nspec = model.spec.contacts.neighbours
+    return (
+        f"the contact list still overflows after {reallocations} reallocations in one chunk (capacity reached: "
+        f"{nspec.capacity} pairs for {nspec.n_particles} particles, {nspec.cell_capacity} particles per cell); "
+        f"likely cause: the particles crowd together far beyond the packing (an explosion or a collapse), or the "
+        f"skin ({nspec.skin:.3g} m) is large; raise [contacts] capacity_factor to start with more room, lower "
+        f"[contacts] skin, or check the time step and the loading"
+    )
+
+
 def _time_step_note(dt: float, critical: float | None) -> str:
     if critical is None or not np.isfinite(critical):
         return f"dt = {dt:.4g} s"
@@ -157,6 +170,7 @@ def run(
     energy_tolerance: float | None = DEFAULT_ENERGY_TOLERANCE,
     domain="auto",
     critical_time_step: float | None = None,
+    max_reallocations: int = MAX_REALLOCATIONS,
 ) -> RunResult:
     """Run ``steps`` steps in chunks of ``output_every``; frames at t = 0 and after every chunk.
 
@@ -178,6 +192,9 @@ def run(
     * ``domain`` (m): ``"auto"`` (default) = the initial bounding box grown by 10 x its largest
       side on every side; a (2,3) box ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``; None: off.
     * ``critical_time_step`` (s, optional) is only quoted in the messages.
+    * ``max_reallocations`` (default ``MAX_REALLOCATIONS``): how many times one chunk may
+      overflow the contact list (grown and rerun each time) before the run stops with a
+      ``SimulationError`` naming the capacity reached.
     """
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
@@ -207,7 +224,7 @@ def run(
 
     emit(state)
     done = 0
-    reallocations = 0
+    reallocations = 0  # of the chunk being run
 
     def result():
         return RunResult(state, model, _concat(measures), frames, _time.perf_counter() - t0, done)
@@ -223,13 +240,16 @@ def run(
             n = min(chunk, steps - done)
             new_state, meas = engine.advance(model, params, state, n)
             code = int(new_state.error)
-            if code == ERR_NEIGHBOUR_OVERFLOW:
+            if code == Error.NEIGHBOUR_OVERFLOW:
+                if reallocations >= max_reallocations:
+                    fail(done + int(np.argmax(np.asarray(meas.error) != 0)) + 1, code, "neighbour overflow",
+                         _overflow_detail(model, reallocations), model.spec.contacts.neighbours.capacity)
                 # grow the contact list on the host and rerun the chunk from its start
                 model, state = grow_contact_capacity(model, state, new_state.contact.neighbours)
                 reallocations += 1
                 continue
-            if code & ERR_NAN:
-                first_bad = int(np.argmax((np.asarray(meas.error) & ERR_NAN) != 0))
+            if code & Error.NAN:
+                first_bad = int(np.argmax((np.asarray(meas.error) & int(Error.NAN)) != 0))
                 x, v = np.asarray(new_state.position), np.asarray(new_state.velocity)
                 bad = np.nonzero(~(np.all(np.isfinite(x), 1) & np.all(np.isfinite(v), 1)))[0]
                 who = f"{len(bad)} particles (first: {bad[0]})" if len(bad) else "some particles"
@@ -250,7 +270,7 @@ def run(
                 if k is not None:
                     fail(
                         done + k + 1,
-                        ERR_ENERGY_GROWTH,
+                        int(Error.ENERGY_GROWTH),
                         "energy growth",
                         f"energy {d['energy']:.4g} J - work put in {d['work']:.4g} J + dissipated {d['dissipated']:.4g} J "
                         f"grew by {d['growth']:.4g} J since the first step, more than energy_tolerance "
@@ -267,7 +287,7 @@ def run(
                     i = int(out[0])
                     fail(
                         done + n,
-                        ERR_DOMAIN,
+                        int(Error.DOMAIN),
                         "domain",
                         f"{len(out)} particles left the domain {box.tolist()} m (first: particle {i} at "
                         f"{x[i].tolist()} m); likely cause: the numerics exploded (time step "
@@ -278,6 +298,7 @@ def run(
             state = new_state
             measures.append(meas)
             done += n
+            reallocations = 0
             emit(state, meas)
             note = on_chunk(state, meas) if on_chunk is not None else None
             if bar is not None:

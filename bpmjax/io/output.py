@@ -65,7 +65,6 @@ class RunWriter:
         for k in ("kinetic", "beam", "contact"):
             ext(f"energy/{k}", ())
         self.frames = 0
-        self.energy_fn = None
 
     def append(self, state, energies: dict):
         """Write one frame. ``energies``: {'kinetic','beam','contact'} in J."""

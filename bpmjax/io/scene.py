@@ -14,11 +14,12 @@ from typing import Any
 import numpy as np
 
 from bpmjax.packing.bonding import bond_pairs
-from bpmjax.core.build import Group, build_model, initial_velocities, make_params
+from bpmjax.core.build import Group
 from bpmjax.core.model import BREAKAGE_MODES
+from bpmjax.core.errors import InputError
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """A malformed scene: the message names the key and what is expected."""
 
 
@@ -288,26 +289,12 @@ def _load_particles(scene: Scene):
     return x, r, mat, None
 
 
-def contact_options(contacts: dict | None) -> dict:
-    """build_model keywords for a [contacts] section (none when absent)."""
-    if contacts is None:
-        return {}
-    return dict(
-        contacts=True,
-        skin=contacts["skin"],
-        capacity_factor=contacts["capacity_factor"],
-        max_speed=contacts["max_speed"],
-        steps_per_contact=contacts["steps_per_contact"],
-    )
-
-
-def build_scene(scene: Scene):
-    """(model, params, state, info) from a validated scene; ``info`` holds dt choice and group names."""
-    from bpmjax.core import engine
-    from bpmjax.core.timestep import TimeStepError, choose_time_step
+def scene_plan(scene: Scene):
+    """The plan of a validated scene (particles, beam pairs, groups, walls, sections): see ``bpmjax.scenes.plan``."""
+    from bpmjax.scenes.plan import Plan
 
     x, r, mat, file_pairs = _load_particles(scene)
-    bm, sim, path = scene.beams, scene.simulation, scene.path
+    bm, path = scene.beams, scene.path
     if isinstance(bm["pairs"], str):
         if bm["pairs"] != "auto":
             raise SceneError(f'{_where(path, "beams", "pairs")}: expected "auto" or a list of [i, j]')
@@ -326,64 +313,21 @@ def build_scene(scene: Scene):
         else:
             idx = list(range(len(x))) if g["indices"] == "all" else g["indices"]
         groups.append(Group(**{**{k: v for k, v in g.items() if k not in ("indices", "box")}, "indices": idx}))
-    list_lengths = [len(v) for v in list(bm.values()) + [scene.particles["density"]] if isinstance(v, list)]
-    n_mat = max([int(mat.max()) + 1 if len(mat) else 1] + list_lengths)
-    try:
-        model = build_model(
-            x,
-            r,
-            pairs.reshape(-1, 2),
-            groups=groups,
-            particle_material=mat,
-            n_materials=n_mat,
-            seed=bm["seed"],
-            breakage=bm["breakage"],
-            twist_in_angle=bm["twist_in_angle"],
-            disorder=bm["weibull_modulus"] is not None,
-            rotation=sim["rotation"],
-            gravity=sim["gravity"] is not None,
-            local_damping=scene.damping["local"] > 0,
-            viscous_damping=scene.damping["viscous"] > 0,
-            precision=sim["precision"],
-            n_walls=len(scene.walls),
-            **contact_options(scene.contacts),
-        )
-        kw = dict(
-            beam_youngs_modulus=bm["youngs_modulus"],
-            beam_poisson=bm["poisson"],
-            diameter_ratio=bm["diameter_ratio"],
-            strain_threshold=bm["strain_threshold"],
-            angle_threshold=bm["angle_threshold"],
-            density=scene.particles["density"],
-            damping_local=scene.damping["local"],
-            damping_viscous=scene.damping["viscous"],
-            soft_temperature=bm["soft_temperature"],
-            gravity=sim["gravity"] or (0.0, 0.0, 0.0),
-        )
-        if bm["weibull_modulus"] is not None:
-            kw["weibull_modulus"] = bm["weibull_modulus"]
-        if scene.contacts is not None:
-            from bpmjax.contacts.stage import make_contact_params, make_wall_params
+    return Plan(positions=x, radii=r, material=mat, beam_pairs=pairs.reshape(-1, 2), beams=bm, damping=scene.damping,
+                simulation=scene.simulation, density=scene.particles["density"], contacts=scene.contacts,
+                walls=scene.walls, groups=groups, source=path)
 
-            c = scene.contacts
-            kw["contact"] = make_contact_params(model.spec, c["youngs_modulus"], c["poisson"], c["restitution"], c["friction"])
-            if scene.walls:
-                kw["walls"] = make_wall_params(model.spec, scene.walls)
-        params = make_params(model.spec, groups, dt=1.0, **kw)
-    except ValueError as e:
-        raise SceneError(f"{path}: {e}") from None
-    v0, w0 = initial_velocities(model, groups)
-    state = engine.init(model, params, x, v0, w0)
-    try:
-        dt, crit = choose_time_step(model, params, state, sim["dt"], sim["dt_safety"])
-    except TimeStepError as e:
-        raise SceneError(f"{_where(path, 'simulation', 'dt')}: {e}") from None
-    params = params._replace(dt=params.dt * 0 + dt)
+
+def build_scene(scene: Scene):
+    """(model, params, state, info) from a validated scene; ``info`` holds dt choice and group names."""
+    from bpmjax.scenes.plan import build
+
+    b = build(scene_plan(scene))
     info = {
-        "dt": dt,
-        "critical_time_step": crit,
-        "group_names": [g.name for g in groups],
-        "groups": groups,
+        "dt": b.dt,
+        "critical_time_step": b.critical_time_step,
+        "group_names": [g.name for g in b.groups],
+        "groups": b.groups,
         "wall_names": [w["name"] for w in scene.walls],
     }
-    return model, params, state, info
+    return b.model, b.params, b.state, info

@@ -10,6 +10,7 @@ import sys
 import time
 from pathlib import Path
 
+from bpmjax.core.errors import EXIT_INPUT, EXIT_INTERRUPTED, USER_OS_ERRORS, InputError, report_internal_error, user_error_text
 from bpmjax.packing.sdf import SHAPES
 from bpmjax.packing.specimen import DEFAULT_R_MAX, DEFAULT_R_MIN, pack, write_specimen
 
@@ -75,9 +76,9 @@ def run_pack(args: argparse.Namespace) -> int:
                     refill_levels=args.refill_levels, gap_tolerance=args.gap_tolerance,
                     progress=True)
         write_specimen(args.out, spec)
-    except (ValueError, OSError) as err:
-        print(f"bpmjax pack: error: {err}", file=sys.stderr)
-        return 2
+    except (InputError, *USER_OS_ERRORS) as err:  # the user's input; anything else is a bug (bpmjax.cli.main)
+        print(f"bpmjax pack: error: {user_error_text(err)}", file=sys.stderr)
+        return EXIT_INPUT
     a = spec.attrs
     n_refill = spec.n_spheres - a["n_front"]
     print(f"spheres:            {spec.n_spheres} ({a['n_front']} front, {n_refill} refill)")
@@ -91,11 +92,17 @@ def run_pack(args: argparse.Namespace) -> int:
 
 
 def main(argv=None) -> int:
-    """Stand-alone entry: ``python -m bpmjax.packing.cli pack ...``."""
+    """Stand-alone entry: ``python -m bpmjax.packing.cli pack ...`` (exit codes as ``bpmjax``)."""
     parser = argparse.ArgumentParser(prog="bpmjax")
     add_parser(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(argv)
-    return args.func(args)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("bpmjax pack: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception:  # run_pack reports the user's errors itself: anything else is a bug
+        return report_internal_error("bpmjax pack")
 
 
 if __name__ == "__main__":

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bpmjax.core.errors import InputError
+
 #: midpoint-rule cells per axis used by :meth:`SDF.volume` for composed boundaries
 VOLUME_QUADRATURE_CELLS = 160
 
@@ -28,14 +30,14 @@ def _points(points) -> np.ndarray:
 def _finite_pair(name: str, value) -> tuple[float, float]:
     pair = tuple(float(v) for v in value)
     if len(pair) != 2 or not all(np.isfinite(pair)):
-        raise ValueError(f"{name} must be two finite numbers (x, y) in m, got {value!r}")
+        raise InputError(f"{name} must be two finite numbers (x, y) in m, got {value!r}")
     return pair
 
 
 def _require_positive(**values) -> None:
     for name, value in values.items():
         if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive length in m, got {value!r}")
+            raise InputError(f"{name} must be a positive length in m, got {value!r}")
 
 
 def layer_index(z, interfaces) -> np.ndarray:
@@ -138,7 +140,7 @@ class Box(SDF):
     def __post_init__(self):
         size = tuple(float(v) for v in self.size)
         if len(size) != 3:
-            raise ValueError(f"size must be three lengths (lx, ly, lz) in m, got {self.size!r}")
+            raise InputError(f"size must be three lengths (lx, ly, lz) in m, got {self.size!r}")
         _require_positive(lx=size[0], ly=size[1], lz=size[2])
         object.__setattr__(self, "size", size)
         object.__setattr__(self, "center", _finite_pair("center", self.center))
@@ -223,9 +225,9 @@ class Layered(SDF):
         z = tuple(float(v) for v in np.atleast_1d(self.interfaces))
         lo, hi = self.body.bounds()
         if not z or not np.all(np.isfinite(z)) or np.any(np.diff(z) <= 0):
-            raise ValueError(f"layer interfaces must be strictly increasing heights in m, got {z}")
+            raise InputError(f"layer interfaces must be strictly increasing heights in m, got {z}")
         if z[0] <= lo[2] or z[-1] >= hi[2]:
-            raise ValueError(f"layer interfaces {z} m must lie strictly between the body's bottom "
+            raise InputError(f"layer interfaces {z} m must lie strictly between the body's bottom "
                              f"{lo[2]:g} m and top {hi[2]:g} m")
         object.__setattr__(self, "interfaces", z)
 
@@ -251,7 +253,7 @@ def borehole(body: SDF, radius: float, center=(0.0, 0.0)) -> Difference:
     lo, hi = body.bounds()
     cx, cy = hole.center
     if cx - radius <= lo[0] or cx + radius >= hi[0] or cy - radius <= lo[1] or cy + radius >= hi[1]:
-        raise ValueError(f"borehole of radius {radius:g} m at ({cx:g}, {cy:g}) m does not fit "
+        raise InputError(f"borehole of radius {radius:g} m at ({cx:g}, {cy:g}) m does not fit "
                          f"inside the body's x range [{lo[0]:g}, {hi[0]:g}] m and y range "
                          f"[{lo[1]:g}, {hi[1]:g}] m")
     return Difference(body, hole)
@@ -271,11 +273,11 @@ def make_boundary(shape: str = "cylinder", *, diameter: float = 0.05, height: fl
     other shape tags its layers too.
     """
     if shape not in SHAPES:
-        raise ValueError(f"unknown shape {shape!r}: choose one of {', '.join(SHAPES)}")
+        raise InputError(f"unknown shape {shape!r}: choose one of {', '.join(SHAPES)}")
     if shape == "layers" and not layers:
-        raise ValueError("shape 'layers' needs the layer interface heights (--layers z1 z2 ...)")
+        raise InputError("shape 'layers' needs the layer interface heights (--layers z1 z2 ...)")
     if shape == "borehole" and borehole_radius is None:
-        raise ValueError("shape 'borehole' needs the hole radius (--borehole-radius)")
+        raise InputError("shape 'borehole' needs the hole radius (--borehole-radius)")
     body: SDF = Cylinder(diameter, height) if shape == "cylinder" else Box(size)
     if layers:
         body = Layered(body, tuple(layers))

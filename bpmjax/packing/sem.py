@@ -29,6 +29,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
+from bpmjax.core.errors import InputError
+
 from bpmjax.packing.sdf import SDF
 
 #: overlap allowed between spheres, as a fraction of r_max: round-off of the tangency solves only
@@ -301,7 +303,7 @@ def _seed_tetrahedron(boundary: SDF, radii: np.ndarray) -> np.ndarray:
     centre, depth = _deepest_point(boundary)
     centres += centre - centres.mean(axis=0)
     if np.any(boundary(centres) > -radii):
-        raise ValueError(
+        raise InputError(
             f"spheres too big for the boundary: a seed of four touching spheres of radius up to "
             f"{radii.max():g} m does not fit (the deepest point found is only {depth:g} m from "
             f"the surface); use smaller radii or a larger specimen")
@@ -463,23 +465,23 @@ def sem_pack(boundary: SDF, r_min: float | None = None, r_max: float | None = No
     if radius_list is not None:
         radius_list = np.asarray(radius_list, dtype=np.float64).ravel()
         if radius_list.size == 0 or not np.all(np.isfinite(radius_list)):
-            raise ValueError("radius_list must hold at least one finite radius in m")
+            raise InputError("radius_list must hold at least one finite radius in m")
         r_min = float(radius_list.min()) if r_min is None else r_min
         r_max = float(radius_list.max()) if r_max is None else r_max
     if r_min is None or r_max is None:
-        raise ValueError("give r_min and r_max (m), or radius_list")
+        raise InputError("give r_min and r_max (m), or radius_list")
     if not (np.isfinite(r_min) and np.isfinite(r_max) and 0 < r_min <= r_max):
-        raise ValueError(f"need 0 < r_min <= r_max, got r_min = {r_min!r} m, r_max = {r_max!r} m")
+        raise InputError(f"need 0 < r_min <= r_max, got r_min = {r_min!r} m, r_max = {r_max!r} m")
     if radius_list is not None and (radius_list.min() < r_min or radius_list.max() > r_max):
-        raise ValueError(f"radius_list must lie within [r_min, r_max] = [{r_min:g}, {r_max:g}] m")
+        raise InputError(f"radius_list must lie within [r_min, r_max] = [{r_min:g}, {r_max:g}] m")
     r_fill_min = 0.5 * r_min if r_fill_min is None else r_fill_min
     if refill and not 0 < r_fill_min <= r_min:
-        raise ValueError(f"need 0 < r_fill_min <= r_min, got r_fill_min = {r_fill_min!r} m, "
+        raise InputError(f"need 0 < r_fill_min <= r_min, got r_fill_min = {r_fill_min!r} m, "
                          f"r_min = {r_min!r} m")
     if refill and refill_levels < 1:
-        raise ValueError(f"refill_levels must be at least 1, got {refill_levels!r}")
+        raise InputError(f"refill_levels must be at least 1, got {refill_levels!r}")
     if retry_depth < 0 or batch_size < 1:
-        raise ValueError(f"need retry_depth >= 0 and batch_size >= 1, got {retry_depth!r}, "
+        raise InputError(f"need retry_depth >= 0 and batch_size >= 1, got {retry_depth!r}, "
                          f"{batch_size!r}")
 
     rng = np.random.default_rng(seed)

@@ -19,6 +19,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from bpmjax.core.errors import InputError
 from bpmjax.packing.bonding import bond_pairs, coordination_number
 from bpmjax.packing.sdf import SDF, make_boundary
 from bpmjax.packing.sem import sem_pack
@@ -31,7 +32,7 @@ DEFAULT_R_MIN = 1.14e-3
 DEFAULT_R_MAX = 1.58e-3
 
 
-class SpecimenError(ValueError):
+class SpecimenError(InputError):
     """A specimen (or specimen file) that is malformed; the message says what and what to do."""
 
 
@@ -191,8 +192,8 @@ def pack(shape: str | SDF = "cylinder", *, diameter: float = 0.05, height: float
         r_min = DEFAULT_R_MIN if r_min is None else r_min
         r_max = DEFAULT_R_MAX if r_max is None else r_max
     if not gap_tolerance >= 0:
-        raise ValueError(f"gap_tolerance must be >= 0 (a fraction of the mean radius sum), "
-                         f"got {gap_tolerance!r}")
+        raise SpecimenError(f"gap_tolerance must be >= 0 (a fraction of the mean radius sum), "
+                            f"got {gap_tolerance!r}")
     packing = sem_pack(boundary, r_min, r_max, radius_list=radius_list, seed=seed, refill=refill,
                        r_fill_min=r_fill_min, refill_levels=refill_levels, progress=progress)
     beams = bond_pairs(packing.positions, packing.radii, gap_tolerance)

@@ -6,7 +6,12 @@ are always computed the same way.  Inputs are NumPy arrays: axial strain
 optional lateral strain (fraction, extension negative as measured: a bulging
 specimen has negative lateral strain) and broken-beam counts.
 
-* UCS: the peak axial stress; ``peak_strain`` the axial strain there.
+* First loading branch: the curve up to the first point where the stress has fallen below
+  (1 - ``FAILURE_DROP``) x the peak so far, once that peak is at least ``BRANCH_FLOOR`` x the
+  curve's maximum (and, for a simulated curve, once beams have broken).  A failed specimen
+  that stiffens again on its debris (a fixed-length run continues past failure) does not
+  move the metrics: they are those of the first branch.
+* UCS: the peak axial stress of the first branch; ``peak_strain`` the axial strain there.
 * E tangent: least-squares slope of the pre-peak curve over
   sigma in [0.4, 0.6] x UCS (the tangent at 50 % of peak, ISRM), falling back
   to the two points bracketing 50 % when the window holds fewer than 3 points.
@@ -21,6 +26,26 @@ import numpy as np
 
 WINDOW = (0.4, 0.6)
 CI_FRACTION = 0.02
+# The first loading branch ends at a drop of 20 % below the peak so far.  Chosen between the
+# brittle drop of a failing specimen (to 50-60 % of the peak within a few curve points, where
+# the UCS run stops) and the small steps of pre-peak cracking (a few per cent on a few hundred
+# spheres); a drop that never recovers is failure whatever its size.
+FAILURE_DROP = 0.2
+# ... counted only once the peak so far is half the curve's maximum: seating noise at the start
+# of a lab curve (or a simulated start-up transient) is not a peak
+BRANCH_FLOOR = 0.5
+
+
+def first_branch_end(stress, broken=None, drop: float = FAILURE_DROP, floor: float = BRANCH_FLOOR) -> int:
+    """Index of the last point of the first loading branch (see the module docstring)."""
+    sig = np.asarray(stress, float)
+    peak = np.fmax.accumulate(np.where(np.isfinite(sig), sig, -np.inf))
+    top = np.nanmax(sig) if np.any(np.isfinite(sig)) else 0.0
+    ended = (peak > 0) & (peak >= floor * top) & (sig < (1.0 - drop) * peak)
+    if broken is not None:
+        ended &= np.asarray(broken, float) > 0
+    idx = np.nonzero(ended)[0]
+    return int(idx[0]) if len(idx) else len(sig) - 1
 
 
 def _slope(x, y):
@@ -43,19 +68,22 @@ def _window(strain, stress, peak_index, ucs):
 
 
 def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None) -> dict:
-    """Dict with ucs, peak_strain, young_tangent, young_secant, poisson, crack_initiation_stress.
+    """Dict with ucs, peak_strain, peak_index, young_tangent, young_secant, poisson, crack_initiation_stress.
 
-    Moduli carry the stress unit of the input (MPa in -> MPa out); NaN where undefined.
+    Moduli carry the stress unit of the input (MPa in -> MPa out); NaN where undefined.  All of
+    them are taken on the first loading branch (:func:`first_branch_end`).
     """
     eps = np.asarray(axial_strain, float)
     sig = np.asarray(axial_stress, float)
     if eps.shape != sig.shape or eps.ndim != 1 or len(eps) < 3:
         raise ValueError("axial_strain and axial_stress must be 1-D arrays of the same length (>= 3)")
-    k = int(np.nanargmax(sig))
+    end = first_branch_end(sig, broken)
+    k = int(np.nanargmax(sig[: end + 1]))
     ucs = float(sig[k])
     out = {
         "ucs": ucs,
         "peak_strain": float(eps[k]),
+        "peak_index": k,
         "young_tangent": float("nan"),
         "young_secant": float("nan"),
         "poisson": float("nan"),

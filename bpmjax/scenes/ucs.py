@@ -1,9 +1,11 @@
 """The uniaxial compression (UCS) scene: a bonded cylinder between two rigid platens.
 
-Set-up: the specimen (packed, or read from a specimen file) sits between two
-walls touching its ends; the bottom platen is fixed, the top one moves down at
-``[platens] speed``.  Measured every step: the reaction on each platen.  Every
-``curve_every`` steps one curve point is recorded (means over the chunk):
+A scene is a plan and one measurement.  The plan (:func:`ucs_plan`): the specimen (packed,
+or read from a specimen file) between two walls touching its ends, the bottom platen fixed,
+the top one moving down at ``[platens] speed``; :func:`build_ucs` hands it to the one
+builder (``bpmjax.scenes.plan.build``), and :func:`candidate_params` turns a calibration
+candidate or a sweep member into parameters.  The measurement (:func:`curve_point`): for
+every chunk of ``curve_every`` steps one curve point, the means over the chunk of
 
 * axial stress = platen force / initial area A0 = pi D^2 / 4 (top and bottom separately;
   ``axial_stress_MPa`` is their mean), compression positive;
@@ -13,7 +15,10 @@ walls touching its ends; the bottom platen is fixed, the top one moves down at
   negative when the specimen bulges;
 * broken beams.
 
-Derived metrics come from ``bpmjax.metrics`` (the same code runs on lab curves).
+The command's run (:func:`run_ucs`, host loop, NumPy) and the traced record of the
+differentiable problem and the sweep (:func:`record`, ``jax.numpy``) call the same
+function.  Metrics (:func:`summarize`) come from that full-resolution record, on its first
+loading branch (``bpmjax.scenes.metrics``: the same code runs on lab curves).
 
 Quasi-statics: ``quasi_static_error`` is the largest |sigma_top - sigma_bottom| /
 mean over the pre-peak points between 10 % and 90 % of the peak and before crack
@@ -22,14 +27,12 @@ the run warns that the loading is too fast.
 
 Damping: the default is mass-proportional viscous damping (``[damping] viscous``
 = 8e4 1/s, about 10 % of critical for the specimen's lowest axial mode), not
-Cundall local damping.  Measured on the default specimen: local damping
-(alpha = 0.7) acts as a drag against the absolute velocity of every particle of
-the translating specimen (the bottom platen is fixed, so the whole specimen moves
-down at up to the platen speed), which made the bottom platen read 45 % less than
-the top one at the peak; viscous damping drags by c M v/2, 0.2 % of the peak load.
-Local damping stays available (``[damping] local``); it does not change a truly
-quasi-static elastic slope but it absorbs the energy released at failure, so the
-post-peak branch is gentler than the undamped one.
+Cundall local damping: with the bottom platen fixed the whole specimen translates
+down at up to the platen speed, and local damping acts as a drag against that
+absolute motion, so the two platens read different forces (docs/ucs.md has the
+measurement); viscous drag is c M v / 2.  Local damping stays available
+(``[damping] local``); it absorbs the energy released at failure, so the post-peak
+branch is gentler than the undamped one.
 
 Contacts: ``[contacts] youngs_modulus`` absent means "the beam modulus", so every
 stiffness of the test scales with E_b and the macroscopic E scales exactly with it
@@ -43,11 +46,20 @@ import json
 import os
 import time
 import warnings
-from typing import Any
+from typing import Any, NamedTuple
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from bpmjax.io.scene import SCHEMA, SceneError, _REQUIRED, read_toml, validate_section
+from bpmjax.core import engine
+from bpmjax.core.engine import energies
+from bpmjax.host import runner
+from bpmjax.io.output import RunWriter
+from bpmjax.io.scene import SCHEMA, SceneError, read_toml, validate_section
+from bpmjax.packing.specimen import pack, read_specimen
+from bpmjax.scenes.metrics import CI_FRACTION, ucs_metrics
+from bpmjax.scenes.plan import Plan, build
 
 QS_WARN = 0.05
 DEFAULT_SPECIMEN = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "ucs_default.h5")
@@ -162,7 +174,6 @@ def default_specimen_settings() -> dict:
 
 def load_specimen(cfg: UCSConfig, specimen_path: str | None = None, progress: bool = False):
     """The Specimen to test: ``specimen_path``, [specimen] file, or packed from [specimen]."""
-    from bpmjax.packing.specimen import pack, read_specimen
 
     path = specimen_path or cfg["specimen"]["file"]
     sp = cfg["specimen"]
@@ -185,7 +196,7 @@ def load_specimen(cfg: UCSConfig, specimen_path: str | None = None, progress: bo
 
 @dataclasses.dataclass
 class UCSSetup:
-    """A ready UCS test: model, parameters, initial state and the geometry the measurements need."""
+    """A ready UCS test: model, parameters, initial state and the geometry the measurement needs (SI)."""
 
     model: Any
     params: Any
@@ -201,6 +212,28 @@ class UCSSetup:
     config: UCSConfig
     n_beams: int
 
+    @property
+    def strain_per_step(self) -> float:
+        """Axial strain the top platen adds per step (platen speed x dt / H0)."""
+        return self.speed * float(self.params.dt) / self.height
+
+    @property
+    def curve_every(self) -> int:
+        """Steps per curve point ([simulation] curve_every): the resolution of the record."""
+        return int(self.config["simulation"]["curve_every"])
+
+    def steps_to(self, strain: float) -> int:
+        """Steps to reach ``strain``, rounded up to whole curve points."""
+        n = int(np.ceil(strain / self.strain_per_step - 1e-9))
+        return int(np.ceil(n / self.curve_every) * self.curve_every)
+
+    def with_params(self, params) -> "UCSSetup":
+        """The same test with other parameters (a candidate): the state at rest re-evaluated for them."""
+
+        speed = float(-np.asarray(params.walls.velocity)[1, 2])
+        return dataclasses.replace(self, params=params, state=engine.init(self.model, params, self.state.position),
+                                   speed=speed)
+
 
 def contact_modulus(cfg: UCSConfig) -> float:
     """[contacts] youngs_modulus, or the (first material's) beam modulus when absent (Pa)."""
@@ -211,67 +244,143 @@ def contact_modulus(cfg: UCSConfig) -> float:
     return float(e)
 
 
-def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, progress: bool = False) -> UCSSetup:
-    """Place platens on a specimen and build everything the run needs (SI units)."""
-    import jax.numpy as jnp
+def ucs_plan(cfg: UCSConfig, specimen):
+    """The UCS test's plan (bpmjax.scenes.plan) and its geometry: platens on the specimen's ends."""
 
-    from bpmjax.core import engine
-    from bpmjax.core.build import build_model, make_params
-    from bpmjax.contacts.stage import make_contact_params, make_wall_params
-    from bpmjax.io.scene import contact_options
-    from bpmjax.core.timestep import TimeStepError, choose_time_step
-
-    spec_ = specimen if specimen is not None else load_specimen(cfg, specimen_path, progress)
-    x = np.asarray(spec_.positions, np.float64)
-    r = np.asarray(spec_.radii, np.float64)
-    bm, ct, pl, sim, dmp = cfg["beams"], cfg["contacts"], cfg["platens"], cfg["simulation"], cfg["damping"]
+    x = np.asarray(specimen.positions, np.float64)
+    r = np.asarray(specimen.radii, np.float64)
+    pl = cfg["platens"]
     z_bot = float(np.min(x[:, 2] - r))
     z_top = float(np.max(x[:, 2] + r))
     height = z_top - z_bot
     center = 0.5 * (x[:, :2].min(0) + x[:, :2].max(0))
     rho = np.linalg.norm(x[:, :2] - center, axis=1)
     diameter = 2.0 * float(np.max(rho + r))
-    area = np.pi * diameter**2 / 4.0
     band = np.abs(x[:, 2] - (z_bot + 0.5 * height)) < 0.1 * height
     lateral_index = np.nonzero(band & (rho > 0.25 * diameter))[0]
     if len(lateral_index) == 0:
         raise SceneError(f"{cfg.path}: the specimen has no particle on its mid-height surface to measure lateral strain")
+    platen = dict(youngs_modulus=pl["youngs_modulus"], poisson=pl["poisson"], friction=pl["friction"])
     walls = [
-        dict(point=[0.0, 0.0, z_bot], normal=[0.0, 0.0, 1.0], velocity=[0.0, 0.0, 0.0],
-             youngs_modulus=pl["youngs_modulus"], poisson=pl["poisson"], friction=pl["friction"]),
-        dict(point=[0.0, 0.0, z_top], normal=[0.0, 0.0, -1.0], velocity=[0.0, 0.0, -pl["speed"]],
-             youngs_modulus=pl["youngs_modulus"], poisson=pl["poisson"], friction=pl["friction"]),
+        dict(point=[0.0, 0.0, z_bot], normal=[0.0, 0.0, 1.0], velocity=[0.0, 0.0, 0.0], **platen),
+        dict(point=[0.0, 0.0, z_top], normal=[0.0, 0.0, -1.0], velocity=[0.0, 0.0, -pl["speed"]], **platen),
     ]
-    model = build_model(
-        x, r, np.asarray(spec_.beam_pairs),
-        particle_material=np.asarray(spec_.layer), n_materials=1 + int(np.max(spec_.layer)) if len(r) else 1,
-        seed=bm["seed"], breakage=bm["breakage"], twist_in_angle=bm["twist_in_angle"],
-        disorder=bm["weibull_modulus"] is not None, local_damping=dmp["local"] > 0, viscous_damping=dmp["viscous"] > 0,
-        precision=sim["precision"], n_walls=2, **contact_options(ct),
+    layer = np.asarray(specimen.layer)
+    plan = Plan(
+        positions=x, radii=r, material=layer, beam_pairs=np.asarray(specimen.beam_pairs), beams=cfg["beams"],
+        damping=cfg["damping"], simulation=cfg["simulation"], density=2650.0,
+        contacts={**cfg["contacts"], "youngs_modulus": contact_modulus(cfg)}, walls=walls,
+        n_materials=1 + int(np.max(layer)) if len(r) else 1, source=cfg.path,
     )
-    kw = dict(
-        beam_youngs_modulus=bm["youngs_modulus"], beam_poisson=bm["poisson"], diameter_ratio=bm["diameter_ratio"],
-        strain_threshold=bm["strain_threshold"], angle_threshold=bm["angle_threshold"],
-        soft_temperature=bm["soft_temperature"], damping_local=dmp["local"], damping_viscous=dmp["viscous"],
-        contact=make_contact_params(model.spec, contact_modulus(cfg), ct["poisson"], ct["restitution"], ct["friction"]),
-        walls=make_wall_params(model.spec, walls),
-    )
-    if bm["weibull_modulus"] is not None:
-        kw["weibull_modulus"] = bm["weibull_modulus"]
-    try:
-        params = make_params(model.spec, dt=1.0, **kw)
-    except ValueError as e:
-        raise SceneError(f"{cfg.path}: {e}") from None
-    state = engine.init(model, params, x)
-    try:
-        dt, crit = choose_time_step(model, params, state, sim["dt"], sim["dt_safety"])
-    except TimeStepError as e:
-        raise SceneError(f"{cfg.path}: [simulation] dt: {e}") from None
-    params = params._replace(dt=jnp.asarray(dt, model.spec.dtype))
-    return UCSSetup(model, params, state, height, diameter, area, pl["speed"], lateral_index,
-                    rho[lateral_index], center, crit, cfg, len(np.asarray(spec_.beam_pairs)))
+    geometry = dict(height=height, diameter=diameter, area=np.pi * diameter**2 / 4.0, speed=pl["speed"],
+                    lateral_index=lateral_index, lateral_r0=rho[lateral_index], center=center)
+    return plan, geometry
 
 
+def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, progress: bool = False,
+              values: dict | None = None) -> UCSSetup:
+    """The one road from a UCS config (and optionally candidate ``values``) to a ready test (SI units).
+
+    ``values`` ({name: value}, see :data:`CANDIDATE`) are applied by :func:`candidate_params`, the
+    same function the differentiable problem and the sweep use; a ``diameter_ratio`` among them is
+    built into the plan instead (it changes the stiffness, so the time step is chosen for it).
+    """
+
+    if values and "diameter_ratio" in values:
+        cfg = replace_config(cfg, {"beams": {"diameter_ratio": float(values["diameter_ratio"])}})
+        values = {k: v for k, v in values.items() if k != "diameter_ratio"}
+    spec_ = specimen if specimen is not None else load_specimen(cfg, specimen_path, progress)
+    plan, geo = ucs_plan(cfg, spec_)
+    b = build(plan)
+    setup = UCSSetup(b.model, b.params, b.state, critical_time_step=b.critical_time_step, config=cfg,
+                     n_beams=len(np.asarray(spec_.beam_pairs)), **geo)
+    if values:
+        setup = setup.with_params(candidate_params(setup, values))
+    return setup
+
+
+def replace_config(cfg: UCSConfig, replace: dict) -> UCSConfig:
+    """``cfg`` with {section: {key: value}} replaced (validated again, no file round trip)."""
+    merged = {s: {**v, **replace.get(s, {})} for s, v in cfg.sections.items()}
+    new = load_config(overrides={s: {k: v for k, v in d.items() if v is not None} for s, d in merged.items()})
+    for s, d in merged.items():  # a key set to None (no disorder, contact modulus = beam modulus) stays None
+        new.sections[s].update({k: None for k, v in d.items() if v is None})
+    return dataclasses.replace(new, path=cfg.path)
+
+
+# ---------------------------------------------------------------- candidate parameters
+#: what a calibration candidate or a sweep member may set (SI): see :func:`candidate_params`
+CANDIDATE = ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus",
+             "soft_temperature", "platen_speed", "time_step_factor")
+
+
+def candidate_params(setup: UCSSetup, values: dict):
+    """The parameters of ``setup`` with candidate ``values`` {name: scalar (may be traced)}: the only
+    place where a candidate becomes parameters.
+
+    Similarity (exact, tested): with every stiffness (beams, contacts; rigid platens) multiplied by
+    lambda = E_b / E_b,ref, the time step divided by sqrt(lambda) and the platen speed and viscous
+    damping multiplied by sqrt(lambda), the equations of motion are the same in the time
+    t sqrt(lambda): the run takes the same number of steps and every stress is lambda times larger.
+    So a candidate modulus is as quasi-static as the reference run and covers the same strain.
+
+    ``strain_threshold``, ``angle_threshold``, ``weibull_modulus`` replace the values of every
+    material; ``soft_temperature`` the soft step's width.  ``diameter_ratio`` replaces the beam
+    diameter ratio and, when it is larger than the reference, shortens the step by
+    (ratio_ref / ratio)^2 (beam stiffness grows as ratio^2 axially and ratio^4 in bending; the
+    square keeps the step below the critical one for the axially dominated modes of a packing,
+    and is conservative otherwise up to a factor ratio/ratio_ref).  ``platen_speed`` (m/s, top
+    platen) and ``time_step_factor`` (x the step) are loading settings of a sweep.
+    """
+
+    unknown = set(values) - set(CANDIDATE)
+    if unknown:
+        raise ValueError(f"unknown candidate parameters {sorted(unknown)}; known: {', '.join(CANDIDATE)}")
+    p = setup.params
+    dtype = p.dt.dtype
+    ref_e = float(np.asarray(p.beam_youngs_modulus)[0])
+    ref_speed = float(-np.asarray(p.walls.velocity)[1, 2])
+    lam = values.get("youngs_modulus", ref_e) / ref_e
+    root = jnp.sqrt(lam)
+    factor = values.get("time_step_factor", 1.0)
+    rep = {
+        "beam_youngs_modulus": p.beam_youngs_modulus * lam,
+        "contact": p.contact._replace(youngs_modulus=p.contact.youngs_modulus * lam),
+        "damping_viscous": p.damping_viscous * root,
+        "walls": p.walls._replace(velocity=p.walls.velocity * (root * values.get("platen_speed", ref_speed) / ref_speed)),
+    }
+    if "diameter_ratio" in values:
+        ref_beta = p.diameter_ratio
+        rep["diameter_ratio"] = ref_beta * 0 + values["diameter_ratio"]
+        factor = factor * jnp.minimum(1.0, jnp.min(ref_beta / rep["diameter_ratio"]) ** 2)
+    rep["dt"] = p.dt / root * factor
+    for name in ("strain_threshold", "angle_threshold", "weibull_modulus"):
+        if name in values:
+            rep[name] = getattr(p, name) * 0 + values[name]
+    if "soft_temperature" in values:
+        rep["soft_temperature"] = p.soft_temperature * 0 + values["soft_temperature"]
+    cast = lambda v: v if hasattr(v, "_fields") else jnp.asarray(v, dtype)  # noqa: E731
+    return p._replace(**{k: cast(v) for k, v in rep.items()})
+
+
+def config_of(setup: UCSSetup) -> UCSConfig:
+    """A UCS config that rebuilds ``setup`` exactly: its parameters, platen speed and time step (s) written out."""
+    p = setup.params
+    beams = {k: float(np.asarray(getattr(p, k))[0]) for k in ("strain_threshold", "angle_threshold", "diameter_ratio")}
+    beams["youngs_modulus"] = float(np.asarray(p.beam_youngs_modulus)[0])
+    if setup.model.spec.disorder:
+        beams["weibull_modulus"] = float(np.asarray(p.weibull_modulus)[0])
+    replace = {
+        "beams": beams,
+        "contacts": {"youngs_modulus": float(np.asarray(p.contact.youngs_modulus))},
+        "platens": {"speed": setup.speed},
+        "damping": {"viscous": float(p.damping_viscous), "local": float(p.damping_local)},
+        "simulation": {"dt": float(p.dt)},
+    }
+    return replace_config(setup.config, replace)
+
+
+# ---------------------------------------------------------------- the measurement
 def platen_stresses(setup: UCSSetup, wall_force):
     """(sigma_top, sigma_bottom) in Pa from wall reactions (..., 2, 3): compression positive."""
     return wall_force[..., 1, 2] / setup.area, -wall_force[..., 0, 2] / setup.area
@@ -288,13 +397,75 @@ def radial_strain(xy, center, r0, xp=np):
     return xp.sum((rho - r0) * r0) / xp.sum(r0 * r0)
 
 
+class CurvePoint(NamedTuple):
+    """One point of the UCS record (SI): the means over a chunk of ``curve_every`` steps."""
+
+    strain: Any  # axial strain (fraction, compression positive): top platen travel / H0 at the chunk's mean time
+    stress_top: Any  # Pa, reaction on the moving platen / A0, compression positive
+    stress_bottom: Any  # Pa, reaction on the fixed platen / A0
+    lateral: Any  # lateral strain at the chunk's end (negative when the specimen bulges)
+    broken: Any  # broken beams at the chunk's end
+
+
+def curve_point(setup: UCSSetup, params, meas, state, xp=np) -> CurvePoint:
+    """The UCS measurement of one chunk: ``meas`` is the chunk's stacked ``Measure``, ``state`` its end.
+
+    The one definition used by the command's run (``xp=numpy``, float64 on the host) and by the
+    traced record of the differentiable problem and the sweep (``xp=jax.numpy``).
+    """
+    if xp is np:
+        f = lambda a: np.asarray(a, np.float64)  # noqa: E731
+    else:
+        f = lambda a: a  # noqa: E731
+    dtype = None if xp is np else params.dt.dtype
+    speed = -f(params.walls.velocity)[1, 2]
+    wall_force = f(meas.wall_force)
+    top = xp.mean(wall_force[:, 1, 2]) / setup.area
+    bottom = -xp.mean(wall_force[:, 0, 2]) / setup.area
+    strain = xp.mean(f(meas.time)) * speed / setup.height
+    band = f(state.position)[setup.lateral_index]
+    center = xp.asarray(setup.center, dtype)
+    r0 = xp.asarray(setup.lateral_r0, dtype)
+    lateral = -radial_strain(band[:, :2], center, r0, xp)
+    return CurvePoint(strain, top, bottom, lateral, f(meas.broken)[-1])
+
+
+CURVE_COLUMNS = ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams"]
+
+
+def curve_columns(points: CurvePoint) -> dict:
+    """The curve's columns (CURVE_COLUMNS: stresses in MPa) from curve points (numpy or jax arrays)."""
+    top, bottom = points.stress_top / 1e6, points.stress_bottom / 1e6
+    return {"axial_strain": points.strain, "axial_stress_MPa": 0.5 * (top + bottom), "lateral_strain": points.lateral,
+            "stress_top_MPa": top, "stress_bottom_MPa": bottom, "broken_beams": points.broken}
+
+
+def record(setup: UCSSetup, params, n_points: int, curve_every: int | None = None):
+    """The traced UCS run: ``n_points`` curve points of ``curve_every`` steps (default the config's).
+
+    Returns (CurvePoint of arrays (n_points,), final state).  Each chunk is checkpointed: the
+    backward pass keeps n_points states and recomputes one chunk at a time.  The run starts from
+    the rest state of ``params`` (``engine.init``), as ``build_ucs`` does for a single run.
+    """
+
+
+    every = int(curve_every or setup.curve_every)
+    model = setup.model
+    state0 = engine.init(model, params, setup.state.position)
+
+    @jax.checkpoint
+    def chunk(state, _):
+        state, meas = engine.rollout(model, params, state, every)
+        return state, curve_point(setup, params, meas, state, xp=jax.numpy)
+
+    final, points = jax.lax.scan(chunk, state0, None, length=n_points)
+    return points, final
+
+
 def lateral_strain(setup: UCSSetup, position) -> float:
     """Lateral strain at mid-height: minus the radial strain of the band (negative when bulging)."""
     p = np.asarray(position, np.float64)[setup.lateral_index]
     return -float(radial_strain(p[:, :2], setup.center, setup.lateral_r0))
-
-
-CURVE_COLUMNS = ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams"]
 
 
 @dataclasses.dataclass
@@ -308,11 +479,14 @@ class UCSResult:
 
 
 def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> dict:
-    """summary.json content from a curve (metrics in MPa / GPa, labelled)."""
-    from bpmjax.scenes.metrics import CI_FRACTION, ucs_metrics
+    """summary.json content from a full-resolution curve (metrics in MPa / GPa, labelled).
+
+    The metrics are those of the first loading branch (``bpmjax.scenes.metrics.first_branch_end``):
+    a failed specimen that stiffens again on its debris does not move the UCS.
+    """
 
     m = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"])
-    k = int(np.argmax(curve["axial_stress_MPa"]))
+    k = m["peak_index"]
     top, bot = curve["stress_top_MPa"][: k + 1], curve["stress_bottom_MPa"][: k + 1]
     mean = 0.5 * (top + bot)
     # the loading range from 10 % of the peak to 90 % of it or crack initiation, whichever comes
@@ -358,6 +532,14 @@ def softened(stress, broken, peak, stop_fraction):
     return (broken > 0) & (peak > 0) & (stress < stop_fraction * peak)
 
 
+def stop_index(curve: dict, stop_fraction: float) -> int:
+    """Last curve index a single run (:func:`run_ucs`) records: the first point with broken beams and
+    stress below ``stop_fraction`` x the peak so far, or the end (at least index 2)."""
+    sig = np.asarray(curve["axial_stress_MPa"], float)
+    stop = np.nonzero(softened(sig, np.asarray(curve["broken_beams"]), np.maximum.accumulate(sig), stop_fraction))[0]
+    return max(int(stop[0]), 2) if len(stop) else len(sig) - 1
+
+
 def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False, write_h5: bool = True,
             quasi_static: str = "warn") -> UCSResult:
     """Load the specimen to the stop criterion; write outputs when ``out_dir`` is given.
@@ -369,51 +551,39 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     """
     if quasi_static not in ("warn", "raise", "ignore"):
         raise ValueError(f'quasi_static must be "warn", "raise" or "ignore", got {quasi_static!r}')
-    from bpmjax.host import runner
-    from bpmjax.core.engine import energies
 
     cfg = setup.config
-    sim, ld = cfg["simulation"], cfg["loading"]
-    every, out_every = sim["curve_every"], sim["output_every"]
+    ld = cfg["loading"]
+    every, out_every = setup.curve_every, cfg["simulation"]["output_every"]
     dt = float(setup.params.dt)
-    strain_rate_steps = setup.speed * dt / setup.height  # axial strain per step
-    max_steps = min(ld["max_steps"], int(np.ceil(ld["strain_limit"] / strain_rate_steps)))
-    max_steps = int(np.ceil(max_steps / every) * every)
-    rows = {k: [] for k in CURVE_COLUMNS}
+    max_steps = min(setup.steps_to(ld["strain_limit"]), int(np.ceil(ld["max_steps"] / every) * every))
+    points = []
     peak = [0.0, 0.0]  # stress, strain
     writer = None
     if out_dir is not None and write_h5:
-        from bpmjax.io.output import RunWriter
 
         writer = RunWriter(out_dir, setup.model, cfg.text or config_toml(cfg), wall_names=["bottom", "top"])
 
     def on_frame(s, meas):
         if meas is not None:
-            st, sb = platen_stresses(setup, np.asarray(meas.wall_force))
-            t = np.asarray(meas.time)
-            rows["axial_strain"].append(float(np.mean(t)) * setup.speed / setup.height)
-            rows["stress_top_MPa"].append(float(np.mean(st)) / 1e6)
-            rows["stress_bottom_MPa"].append(float(np.mean(sb)) / 1e6)
-            rows["axial_stress_MPa"].append(0.5 * (rows["stress_top_MPa"][-1] + rows["stress_bottom_MPa"][-1]))
-            rows["lateral_strain"].append(lateral_strain(setup, s.position))
-            rows["broken_beams"].append(float(meas.broken[-1]))
+            points.append(curve_point(setup, setup.params, meas, s, xp=np))
         if writer is not None and int(s.step) % out_every == 0:
             e = {k: float(v) for k, v in energies(setup.model, setup.params, s).items()}
             e["contact"] = float(meas.contact_energy[-1]) if meas is not None else 0.0
             writer.append(s, e)
 
+    def stress(p):
+        return 0.5 * (p.stress_top + p.stress_bottom) / 1e6
+
     def on_chunk(s, meas):
-        sig, eps = rows["axial_stress_MPa"][-1], rows["axial_strain"][-1]
+        sig, eps = stress(points[-1]), points[-1].strain
         if sig > peak[0]:
             peak[:] = [sig, eps]
-        return f"strain={eps * 100:.3f}% stress={sig:.2f} MPa peak={peak[0]:.2f} MPa broken={int(rows['broken_beams'][-1])}"
+        return f"strain={eps * 100:.3f}% stress={sig:.2f} MPa peak={peak[0]:.2f} MPa broken={int(points[-1].broken)}"
 
     def stop(s, meas):
-        sig = rows["axial_stress_MPa"][-1]
-        # softening needs broken beams: without that condition a start-up transient (the first
-        # points of a slow run, stress ~0.01 MPa) passed for a peak and stopped the run after 140 steps
-        past = rows["axial_strain"][-1] > peak[1]
-        return past and bool(softened(sig, rows["broken_beams"][-1], peak[0], ld["stop_fraction"]))
+        p = points[-1]
+        return p.strain > peak[1] and bool(softened(stress(p), p.broken, peak[0], ld["stop_fraction"]))
 
     t0 = time.perf_counter()
     try:
@@ -429,7 +599,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
             writer.abort()
         raise
     wall = time.perf_counter() - t0
-    curve = {k: np.asarray(v) for k, v in rows.items()}
+    curve = curve_columns(CurvePoint(*(np.asarray(v, np.float64) for v in zip(*points))))
     summary = summarize(setup, curve, res.steps, wall)
     qs = summary["quasi_static_error"]
     summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
@@ -455,6 +625,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     return result
 
 
+
 def write_outputs(result: UCSResult, out_dir: str):
     """curve.csv, summary.json, curve.png and cracks.png."""
     os.makedirs(out_dir, exist_ok=True)
@@ -473,10 +644,10 @@ def write_outputs(result: UCSResult, out_dir: str):
 
 
 def plot_curve(result: UCSResult, path: str):
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (optional extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
     c, s = result.curve, result.summary
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -504,10 +675,10 @@ def plot_curve(result: UCSResult, path: str):
 
 def plot_cracks(result: UCSResult, path: str):
     """Broken-beam midpoints in two side views (x-z, y-z) over the intact specimen outline."""
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 (optional extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
     topo = result.setup.model.topology
     x = np.asarray(result.final_state.position)

@@ -1,0 +1,52 @@
+"""UCS metrics of the first loading branch (bpmjax.scenes.metrics), on curves with known answers."""
+import numpy as np
+import pytest
+
+from bpmjax.scenes.metrics import FAILURE_DROP, first_branch_end, ucs_metrics
+
+E1, NU = 20e3, 0.2  # MPa, -
+
+
+def failed_then_rehardened():
+    """Linear to 156 MPa, a drop to 62 % of it with broken beams, then a stiffer debris branch to 176.6 MPa
+    (the shipped sweep's member the single-branch metrics got wrong: UCS 176.6, E 2.75 GPa, nu -0.15)."""
+    eps1 = np.linspace(0.0, 156.0 / E1, 60)
+    sig1 = E1 * eps1
+    eps2 = eps1[-1] + np.linspace(1e-5, 4e-4, 10)
+    sig2 = np.linspace(150.0, 0.62 * 156.0, 10)
+    eps3 = eps2[-1] + np.linspace(1e-5, 1e-3, 30)
+    sig3 = sig2[-1] + (176.6 - sig2[-1]) * np.linspace(0, 1, 30)
+    eps = np.concatenate([eps1, eps2, eps3])
+    sig = np.concatenate([sig1, sig2, sig3])
+    lat = np.concatenate([-NU * eps1, -NU * eps1[-1] - 0.5 * (eps2 - eps1[-1]), np.full(30, 0.0)])
+    broken = np.concatenate([np.zeros(50), np.linspace(1, 10, 10), np.linspace(20, 200, 40)])
+    return eps, sig, lat, broken
+
+
+def test_first_branch_of_a_rehardened_curve():
+    eps, sig, lat, broken = failed_then_rehardened()
+    m = ucs_metrics(eps, sig, lat, broken)
+    assert m["ucs"] == pytest.approx(156.0)
+    assert m["peak_index"] == 59
+    assert m["young_tangent"] == pytest.approx(E1, rel=1e-9)
+    assert m["young_secant"] == pytest.approx(E1, rel=1e-9)
+    assert m["poisson"] == pytest.approx(NU, rel=1e-9)
+    # the branch ends at the first point below (1 - drop) x the peak so far
+    end = first_branch_end(sig, broken)
+    assert sig[end] < (1 - FAILURE_DROP) * 156.0 <= sig[end - 1]
+
+
+def test_monotone_curve_and_seating_noise():
+    eps = np.linspace(0, 1e-2, 101)
+    sig = 100.0 * np.sin(np.pi * eps / 1.2e-2)  # one peak, then softening
+    assert ucs_metrics(eps, sig)["ucs"] == pytest.approx(sig.max())
+    # seating noise at the start of a lab curve (0.5 then 0.2 MPa) is not a peak
+    noisy = sig.copy()
+    noisy[1], noisy[2] = 0.5, 0.2
+    assert first_branch_end(noisy) > 50
+    assert ucs_metrics(eps, noisy)["ucs"] == pytest.approx(sig.max())
+    # a simulated curve: no broken beam yet means no failure, whatever the stress does
+    dip = sig.copy()
+    dip[40:45] *= 0.5
+    assert first_branch_end(dip, broken=np.zeros_like(dip)) == len(dip) - 1
+    assert first_branch_end(dip) == 40
