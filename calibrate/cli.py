@@ -39,7 +39,7 @@ def _cmd_fit(args) -> int:
     for w in getattr(targets, "warnings", ()) or ():
         print(f"bpmjax-calibrate: note: {w}", file=sys.stderr)
     if curve is None and targets.peak_strain is None and not (targets.ucs_mpa and targets.young_gpa):
-        # the fit needs a strain to run the simulated test to (Fitter refuses it too, as a plain ValueError)
+        # the fit needs a strain to run the simulated test to: said here with the file's name
         raise tg.TargetError(f"{args.targets or 'targets'}: [targets] needs peak_strain, or both young_gpa and "
                              f"ucs_mpa (they set how far the simulated test is strained), or a lab curve (--curve)")
     from bpmjax.scenes.ucs import load_specimen
@@ -69,7 +69,7 @@ def _cmd_fit(args) -> int:
 def _cmd_sweep(args) -> int:
     import numpy as np
 
-    from bpmjax.io.scene import SceneError
+    from bpmjax.io.config import SceneError
     from bpmjax.scenes.ucs import load_config
 
     from .sweep import read_sweep_file, run_sweep_file
@@ -77,7 +77,7 @@ def _cmd_sweep(args) -> int:
     sf = read_sweep_file(args.config)
     cfg = load_config(sf.options["config"] or DEFAULT_CONFIG)  # its errors name the config file
     if any(r.name == "weibull_modulus" for r in sf.ranges) and cfg["beams"]["weibull_modulus"] is None:
-        # the user's input, refused here with its file names (the Sweeper refuses it too, as a plain ValueError)
+        # refused here with both files' names (the Sweeper's own check cannot name them)
         raise SceneError(f"{args.config}: [parameters.weibull_modulus]: the UCS config {cfg.path or 'default'} has "
                          f"no disorder; set [beams] weibull_modulus there, or do not sweep weibull_modulus")
     res = run_sweep_file(args.config, args.out, overwrite=args.overwrite, progress=not args.quiet)

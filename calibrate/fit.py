@@ -53,10 +53,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from tqdm import tqdm
 
+from bpmjax.core.errors import InputError
+from bpmjax.packing.specimen import write_specimen
+from bpmjax.scenes.metrics import ucs_metrics
 from bpmjax.scenes.ucs import build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
 
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
+from .targets import TargetError
 
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
 HISTORY_COLUMNS = ("iteration", "loss", "grad_norm", "seconds", "temperature", "youngs_modulus_pa", "strain_threshold",
@@ -198,7 +203,7 @@ def load_state(path: str, opt_template=None) -> FitState:
         leaves = [np.asarray(saved[f"opt_{i}"]) for i in range(len([k for k in saved.files if k.startswith("opt_")]))]
     missing = [k for k in FitState._fields if k not in _ARRAYS and k not in meta]
     if missing or "has_u" not in meta:
-        raise ValueError(f"{path}: not a fit state of this version (missing {', '.join(missing) or 'has_u'}); "
+        raise InputError(f"{path}: not a fit state of this version (missing {', '.join(missing) or 'has_u'}); "
                          f"rerun the fit without resuming")
     opt_state = None
     if meta["has_opt_state"]:
@@ -218,7 +223,6 @@ class Fitter:
     """
 
     def __init__(self, targets, curve=None, config=None, specimen=None, options: FitOptions | None = None, log=print):
-        from bpmjax.scenes.metrics import ucs_metrics
 
         self.options = options or FitOptions()
         self.targets = targets
@@ -234,7 +238,7 @@ class Fitter:
             m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
             self.peak_target = m["peak_strain"]
         if self.peak_target is None:
-            raise ValueError("the targets need a peak strain, or both E and UCS, or a curve")
+            raise TargetError("the targets need a peak strain, or both E and UCS, or a curve")
         self.soft_young, self.young_key = YOUNG_KEYS[t.young_kind]  # the E compared with the target
         self.state = initial_state({k: self._config_value(k) for k in ("youngs_modulus", "strain_threshold",
                                                                       "angle_threshold", "diameter_ratio",
@@ -335,7 +339,6 @@ class Fitter:
     def scale_targets(self):
         """E (GPa, of ``targets.young_kind``) and UCS (MPa) to match by the closed-form scalings:
         the targets', else the curve's."""
-        from bpmjax.scenes.metrics import ucs_metrics
 
         young, ucs = self.targets.young_gpa, self.targets.ucs_mpa
         if self.curve is not None and (young is None or ucs is None):
@@ -550,7 +553,6 @@ class Fitter:
         bar = None
         start = state.iteration
         if progress:
-            from tqdm import tqdm
 
             bar = tqdm(total=opts.iterations, initial=start, desc="fit", unit="it", dynamic_ncols=True, mininterval=0.5)
         last_hard = None
@@ -665,7 +667,6 @@ class Fitter:
         return self._report(out_dir, final, state, time.perf_counter() - t_start)
 
     def _report(self, out_dir, final, state: FitState, wall):
-        from bpmjax.packing.specimen import write_specimen
 
         s = final.summary
         t = self.targets
@@ -727,10 +728,10 @@ class Fitter:
         return summary, params, final
 
     def _plot(self, out_dir, final, history):
-        import matplotlib
+        import matplotlib  # noqa: PLC0415 (optional extra)
 
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
         fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
         c = final.curve

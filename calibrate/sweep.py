@@ -57,8 +57,8 @@ from scipy.stats import qmc
 from tqdm import tqdm
 
 from bpmjax.contacts import neighbours
-from bpmjax.core.errors import MAX_REALLOCATIONS, Error, describe
-from bpmjax.io.scene import SceneError, read_toml, validate_section
+from bpmjax.core.errors import MAX_REALLOCATIONS, Error, InputError, SimulationError, describe
+from bpmjax.io.config import SceneError, read_toml, validate_section
 from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import soft_metrics
@@ -235,7 +235,7 @@ class Sweeper:
                 raise ValueError(f"unknown parameter {n!r}; sweepable: {', '.join(PARAMETERS)}")
         spec = setup.model.spec
         if "weibull_modulus" in self.names and not spec.disorder:
-            raise ValueError("weibull_modulus is swept but the UCS config has no disorder: set [beams] weibull_modulus")
+            raise InputError("weibull_modulus is swept but the UCS config has no disorder: set [beams] weibull_modulus")
         self.gradients = gradients
         self.devices = list(devices if devices is not None else jax.devices())
         if gradients and spec.breakage == "hard":
@@ -328,7 +328,7 @@ class Sweeper:
                 continue
             break
         else:
-            raise RuntimeError(f"the contact list still overflowed after {MAX_REALLOCATIONS} reallocations (capacity "
+            raise SimulationError(f"the contact list still overflowed after {MAX_REALLOCATIONS} reallocations (capacity "
                                f"{self.setup.model.spec.contacts.neighbours.capacity} pairs): the specimen is denser "
                                f"than the list allows; raise [contacts] capacity_factor or lower [contacts] skin")
         status = (err | np.where(nan, ERR_NONFINITE_CURVE, 0))[:n].astype(np.int32)

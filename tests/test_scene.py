@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bpmjax.cli import main
-from bpmjax.io.scene import SceneError, parse_scene
+from bpmjax.io.scene import parse_scene
 
 BASE = """
 [simulation]

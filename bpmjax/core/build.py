@@ -7,9 +7,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy.spatial import cKDTree
 
+from bpmjax.contacts.neighbours import allocate
+from bpmjax.contacts.stage import ContactSpec
 from bpmjax.core.errors import InputError
 from bpmjax.core.model import Model, Params, Spec, Topology, material_array
 
@@ -126,7 +130,6 @@ def check_overlaps(positions, radii, min_separation: float = MIN_SEPARATION):
     r = np.asarray(radii, np.float64)
     if len(x) < 2 or not min_separation > 0:
         return
-    from scipy.spatial import cKDTree
 
     pairs = cKDTree(x).query_pairs(min_separation * 2.0 * float(r.max()), output_type="ndarray")
     if len(pairs) == 0:
@@ -215,7 +218,6 @@ def make_params(
 
 def check_precision(precision: str):
     """float64 needs jax_enable_x64; the library never flips it, so say what to do."""
-    import jax
 
     if precision == "float64" and not jax.config.jax_enable_x64:
         raise RuntimeError(
@@ -259,8 +261,6 @@ def build_model(
     external = any(g.force is not None or g.torque is not None for g in groups)
     spec_options.setdefault("external_loads", external)
     if contacts or spec_options.get("n_walls", 0):
-        from bpmjax.contacts.stage import ContactSpec
-        from bpmjax.contacts.neighbours import allocate
 
         nspec = None
         if contacts:

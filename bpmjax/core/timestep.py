@@ -13,15 +13,15 @@ infinite).  Contacts add their own limit (contacts issue) and the smaller wins.
 """
 from __future__ import annotations
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 from scipy.sparse.linalg import LinearOperator, eigsh
 
+from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import beams
 from bpmjax.core.engine import particle_mass
 from bpmjax.core.errors import InputError
-
 
 # seed of Lanczos' start vector: ARPACK's own random start continues one random stream per
 # process, so the n-th estimate of a session differed in its last digits from the first
@@ -120,7 +120,6 @@ def critical_time_step(model, params, state) -> dict:
     """Critical steps by mechanism (s): {'beams': ..., 'contacts': ..., 'critical': min},
     each including the reduction by damping."""
     raw = {"beams": beam_critical_time_step(model, params, state)}
-    from bpmjax.contacts import stage as contact_stage  # contacts add their own limit when the spec has them
 
     c = contact_stage.critical_time_step(model, params, state)
     if c is not None:

@@ -29,10 +29,11 @@ from typing import Callable
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
+from bpmjax.contacts import neighbours
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import engine
-from bpmjax.contacts import neighbours
 from bpmjax.core.errors import MAX_REALLOCATIONS, Error, SimulationError, describe  # MAX_REALLOCATIONS: also runner.MAX_REALLOCATIONS
 
 # The measured energy of velocity Verlet is not its conserved (shadow) energy H~: a mode of
@@ -212,7 +213,6 @@ def run(
     t0 = _time.perf_counter()
     bar = None
     if progress:
-        from tqdm import tqdm
 
         bar = tqdm(total=steps, desc=description, unit="step", dynamic_ncols=True, mininterval=1.0)
 

@@ -8,23 +8,17 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import tomllib
 from typing import Any
 
 import numpy as np
 
-from bpmjax.packing.bonding import bond_pairs
 from bpmjax.core.build import Group
 from bpmjax.core.model import BREAKAGE_MODES
-from bpmjax.core.errors import InputError
+from bpmjax.io.config import _REQUIRED, SceneError, _check, _where, read_toml, validate_section
+from bpmjax.packing.bonding import bond_pairs
+from bpmjax.packing.specimen import read_specimen
+from bpmjax.scenes.plan import Plan, build
 
-
-class SceneError(InputError):
-    """A malformed scene: the message names the key and what is expected."""
-
-
-# section -> key -> (kind, default); kind: "number", "int", "bool", "str", "vector", "numbers", "any"
-_REQUIRED = object()
 SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
     "simulation": {
         "dt": ("dt", "auto"),
@@ -109,98 +103,6 @@ class Scene:
     walls: list = dataclasses.field(default_factory=list)
 
 
-def _where(path, section, key):
-    return f"{path}: [{section}] {key}"
-
-
-def _check(path, section, key, kind, value):
-    w = _where(path, section, key)
-    num = (int, float)
-    if kind == "number":
-        if isinstance(value, bool) or not isinstance(value, num):
-            raise SceneError(f"{w}: expected a number, got {value!r}")
-        return float(value)
-    if kind == "int":
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise SceneError(f"{w}: expected an integer, got {value!r}")
-        return value
-    if kind == "bool":
-        if not isinstance(value, bool):
-            raise SceneError(f"{w}: expected true or false, got {value!r}")
-        return value
-    if kind == "str":
-        if not isinstance(value, str):
-            raise SceneError(f"{w}: expected a string, got {value!r}")
-        return value
-    if kind == "vector":
-        if not (isinstance(value, list) and len(value) == 3 and all(isinstance(v, num) and not isinstance(v, bool) for v in value)):
-            raise SceneError(f"{w}: expected a vector of three numbers like [0.0, 0.0, -9.81], got {value!r}")
-        return [float(v) for v in value]
-    if kind == "material":
-        if isinstance(value, num) and not isinstance(value, bool):
-            return float(value)
-        if isinstance(value, list) and value and all(isinstance(v, num) and not isinstance(v, bool) for v in value):
-            return [float(v) for v in value]
-        raise SceneError(f"{w}: expected a number or a list of numbers (one per material tag), got {value!r}")
-    if kind == "dt":
-        if value == "auto":
-            return value
-        if isinstance(value, num) and not isinstance(value, bool) and value > 0:
-            return float(value)
-        raise SceneError(f'{w}: expected a positive number of seconds or "auto", got {value!r}')
-    if kind == "box":
-        ok = isinstance(value, list) and len(value) == 2 and all(
-            isinstance(c, list) and len(c) == 3 and all(isinstance(v, num) and not isinstance(v, bool) for v in c) for c in value
-        )
-        if not ok:
-            raise SceneError(f"{w}: expected [[xmin, ymin, zmin], [xmax, ymax, zmax]] (m), got {value!r}")
-        return np.asarray(value, np.float64)
-    if kind == "domain":
-        if value in ("auto", "off"):
-            return value
-        return _check(path, section, key, "box", value).tolist()
-    if kind == "indices":
-        if value == "all":
-            return value
-        if isinstance(value, list) and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            return value
-        raise SceneError(f'{w}: expected a list of particle indices or "all", got {value!r}')
-    return value
-
-
-def read_toml(path: str, text: str | None = None) -> tuple[str, dict]:
-    """(text, parsed dict) of a TOML file, or SceneError naming the file (and line, for syntax)."""
-    if text is None:
-        try:
-            with open(path, "rb") as fh:
-                raw = fh.read()
-        except OSError as e:
-            raise SceneError(f"{path}: cannot read the file ({e.strerror})") from None
-        text = raw.decode("utf-8", errors="replace")
-    try:
-        return text, tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{path}: not valid TOML: {e}") from None
-
-
-def validate_section(path: str, section: str, given, keys: dict) -> dict:
-    """Check one table against its schema (unknown, missing, mistyped keys); defaults filled in."""
-    if not isinstance(given, dict):
-        raise SceneError(f"{path}: [{section}] must be a table")
-    for key in given:
-        if key not in keys:
-            raise SceneError(f"{_where(path, section, key)}: unknown key; known keys: {', '.join(keys)}")
-    vals = {}
-    for key, (kind, default) in keys.items():
-        if key in given:
-            vals[key] = _check(path, section, key, kind, given[key])
-        elif default is _REQUIRED:
-            raise SceneError(f"{_where(path, section, key)}: required key is missing")
-        else:
-            vals[key] = default
-    return vals
-
-
 def parse_scene(path: str | os.PathLike, text: str | None = None) -> Scene:
     """Read and validate a scene file (or its text)."""
     path = str(path)
@@ -267,7 +169,6 @@ def parse_scene(path: str | os.PathLike, text: str | None = None) -> Scene:
 def _load_particles(scene: Scene):
     p, path = scene.particles, scene.path
     if p["file"] is not None:
-        from bpmjax.packing.specimen import read_specimen
 
         spec = read_specimen(p["file"])
         return np.asarray(spec.positions), np.asarray(spec.radii), np.asarray(spec.layer), np.asarray(spec.beam_pairs)
@@ -291,7 +192,6 @@ def _load_particles(scene: Scene):
 
 def scene_plan(scene: Scene):
     """The plan of a validated scene (particles, beam pairs, groups, walls, sections): see ``bpmjax.scenes.plan``."""
-    from bpmjax.scenes.plan import Plan
 
     x, r, mat, file_pairs = _load_particles(scene)
     bm, path = scene.beams, scene.path
@@ -320,7 +220,6 @@ def scene_plan(scene: Scene):
 
 def build_scene(scene: Scene):
     """(model, params, state, info) from a validated scene; ``info`` holds dt choice and group names."""
-    from bpmjax.scenes.plan import build
 
     b = build(scene_plan(scene))
     info = {

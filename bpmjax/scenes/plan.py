@@ -25,7 +25,7 @@ from bpmjax.contacts.stage import make_contact_params, make_wall_params
 from bpmjax.core import engine
 from bpmjax.core.build import Group, build_model, initial_velocities, make_params
 from bpmjax.core.timestep import TimeStepError, choose_time_step
-from bpmjax.io.scene import SceneError
+from bpmjax.io.config import SceneError
 
 
 @dataclasses.dataclass

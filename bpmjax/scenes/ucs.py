@@ -54,9 +54,11 @@ import numpy as np
 
 from bpmjax.core import engine
 from bpmjax.core.engine import energies
+from bpmjax.core.errors import InputError
 from bpmjax.host import runner
+from bpmjax.io.config import SceneError, read_toml, validate_section
 from bpmjax.io.output import RunWriter
-from bpmjax.io.scene import SCHEMA, SceneError, read_toml, validate_section
+from bpmjax.io.scene import SCHEMA
 from bpmjax.packing.specimen import pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION, ucs_metrics
 from bpmjax.scenes.plan import Plan, build
@@ -173,25 +175,20 @@ def default_specimen_settings() -> dict:
 
 
 def load_specimen(cfg: UCSConfig, specimen_path: str | None = None, progress: bool = False):
-    """The Specimen to test: ``specimen_path``, [specimen] file, or packed from [specimen]."""
+    """The Specimen to test: ``specimen_path``, [specimen] file, or packed from [specimen].
 
+    A packing the [specimen] values cannot make is reported against the config file."""
     path = specimen_path or cfg["specimen"]["file"]
     sp = cfg["specimen"]
     if path is None and sp == default_specimen_settings() and os.path.exists(DEFAULT_SPECIMEN):
         path = DEFAULT_SPECIMEN  # shipped, packed with exactly these settings (a test checks it)
     if path is not None:
         return read_specimen(path)
-    return pack(
-        "cylinder",
-        diameter=sp["diameter"],
-        height=sp["height"],
-        r_min=sp["r_min"],
-        r_max=sp["r_max"],
-        seed=sp["seed"],
-        refill=sp["refill"],
-        gap_tolerance=sp["gap_tolerance"],
-        progress=progress,
-    )
+    try:
+        return pack("cylinder", diameter=sp["diameter"], height=sp["height"], r_min=sp["r_min"], r_max=sp["r_max"],
+                    seed=sp["seed"], refill=sp["refill"], gap_tolerance=sp["gap_tolerance"], progress=progress)
+    except InputError as e:
+        raise SceneError(f"{cfg.path}: [specimen]: {e}") from None
 
 
 @dataclasses.dataclass
