@@ -39,7 +39,7 @@ def main(argv=None):
 
     import jax
 
-    jax.config.update("jax_enable_x64", args.precision == "float64")
+    jax.config.update("jax_enable_x64", True)  # float32 models are built float32 and stay float32 under x64
     import jax.numpy as jnp
 
     from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen

@@ -268,9 +268,11 @@ class Sweeper:
         return self.problem.n_steps
 
     def strain_grid(self) -> np.ndarray:
-        """The common strain grid the curves are stored on: ``n_points`` points over the reference run."""
-        end = self.n_steps * self.setup.strain_per_step
-        return (np.arange(self.n_points) + 1.0) / self.n_points * end
+        """The common strain grid the curves are stored on: ``n_points`` points from the reference run's
+        first curve point to its last."""
+        ref = self.problem.strain_grid()
+        # a hair inside both ends: a member's recorded strains (mean time x speed) carry round-off
+        return np.linspace(ref[0] * (1 + 1e-9), ref[-1] * (1 - 1e-9), self.n_points)
 
     # -- one member (traced)
     def _member(self, values):
