@@ -91,6 +91,7 @@ def test_bounded_transform_round_trips():
         assert float(to_physical(name, to_unconstrained(name, v))) == pytest.approx(v, rel=1e-9)
 
 
+@pytest.mark.slow  # 154 s (a whole fit with the Poisson bisection); benchmarks/validation.py runs it
 def test_unreachable_poisson_is_reported_and_the_rest_still_fitted(medium, tmp_path):
     targets = SummaryTargets(young_gpa=50.0, poisson=0.45, ucs_mpa=150.0)
     f = fitter(medium, targets, config=FIT, iterations=2, check_every=2)
@@ -238,6 +239,7 @@ def test_fit_state_round_trips_whole(specimen, tmp_path):
     assert load_state(str(tmp_path / "fresh.npz")) == initial_state(f.values)  # u and the optax state: None
 
 
+@pytest.mark.slow  # 155 s (a whole fit); the fast young_kind and soft-secant tests stay; benchmarks/validation.py runs it
 def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path):
     """young_kind = "secant": the scaling stage, the tolerance and the report use the hard run's
     secant modulus (young_secant_gpa), not its tangent (young_gpa)."""

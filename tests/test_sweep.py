@@ -130,6 +130,7 @@ def test_sharded_on_four_host_devices_equals_single_device(setup, batched, tmp_p
     np.testing.assert_allclose(got["ucs"], batched.metrics["ucs_mpa"], rtol=1e-9)
 
 
+@pytest.mark.slow  # 134 s (two sweep sessions); benchmarks/validation.py runs it
 def test_resume_after_forced_stop_runs_each_member_once(setup):
     """A sweep stopped after its first chunk resumes: no member is run twice, none is lost."""
     d = setup[1]

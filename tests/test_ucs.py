@@ -92,6 +92,7 @@ def test_raising_the_strain_threshold_raises_strength(specimen, base):
     assert stronger.summary["ucs_mpa"] > 1.2 * base.summary["ucs_mpa"]
 
 
+@pytest.mark.slow  # 232 s on 2 cores (two 6000-step relaxations): benchmarks/validation.py runs it
 def test_elastic_modulus_equals_a_static_solve(specimen):
     """No breakage: E from the loading curve equals the slope between two damped relaxations."""
     import jax.numpy as jnp
@@ -200,7 +201,8 @@ def test_sweep_member_agrees_with_the_single_run_in_float32(base):
 
     setup = base.setup
     threshold = float(setup.config["beams"]["strain_threshold"])
-    sweeper = Sweeper(setup, ["strain_threshold"], setup.config["loading"]["strain_limit"], n_points=20)
+    # the member runs as far as the single run went (it stopped at softening), not to the strain limit
+    sweeper = Sweeper(setup, ["strain_threshold"], float(base.curve["axial_strain"][-1]), n_points=20)
     res = run_members(sweeper, {"strain_threshold": np.array([threshold])}, np.arange(1), 1)
     assert res.status[0] == 0, res.messages[0]
     for key in ("ucs_mpa", "peak_strain", "young_gpa"):
