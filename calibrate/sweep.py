@@ -59,6 +59,7 @@ from tqdm import tqdm
 from bpmjax.contacts import neighbours
 from bpmjax.core.errors import MAX_REALLOCATIONS, Error, InputError, SimulationError, describe
 from bpmjax.io.config import SceneError, read_toml, validate_section
+from bpmjax.scenes.metrics import labelled
 from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import soft_metrics
@@ -281,8 +282,9 @@ class Sweeper:
         def run(v):
             out = prob.curve(v)
             m = soft_metrics(out["axial_strain"], out["axial_stress_MPa"], out["lateral_strain"])
-            soft = {"ucs_mpa": m["ucs"], "young_gpa": m["young"] / 1e3, "poisson": m["poisson"],
-                    "peak_strain": m["peak_strain"]}
+            # soft_metrics names the tangent modulus "young"
+            soft = labelled({"ucs": m["ucs"], "young_tangent": m["young"], "poisson": m["poisson"],
+                             "peak_strain": m["peak_strain"]})
             return soft, out
 
         if not self.gradients:

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from bpmjax.core.errors import InputError
-from bpmjax.scenes.metrics import ucs_metrics
+from bpmjax.scenes.metrics import LABELS, labelled, ucs_metrics
 
 __all__ = [
     "TargetError",
@@ -629,12 +629,9 @@ def summary_from_metrics(m: Mapping[str, float], young_kind: str = "tangent") ->
     """Target-unit summary {young_gpa, poisson, ucs_mpa, peak_strain} of a ``ucs_metrics`` dict (MPa in)."""
     if young_kind not in YOUNG_KINDS:
         raise TargetError(f"young_kind must be one of {', '.join(YOUNG_KINDS)}, got {young_kind!r}")
-    return {
-        "young_gpa": float(m[f"young_{young_kind}"]) / 1e3,
-        "poisson": float(m["poisson"]),
-        "ucs_mpa": float(m["ucs"]),
-        "peak_strain": float(m["peak_strain"]),
-    }
+    named = labelled({k: float(v) for k, v in m.items() if k in LABELS})
+    return {"young_gpa": named["young_secant_gpa" if young_kind == "secant" else "young_gpa"],
+            "poisson": named["poisson"], "ucs_mpa": named["ucs_mpa"], "peak_strain": named["peak_strain"]}
 
 
 def targets_from_curve(curve: LabCurve, *, young_kind: str = "tangent", tolerance: float = DEFAULT_TOLERANCE,

@@ -127,6 +127,7 @@ def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     assert r_summary["iterations"] == s_summary["iterations"] == 2
 
 
+@pytest.mark.slow  # 213 s beside another test file (a fit with gradient iterations); benchmarks/validation.py runs it
 def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     """A curve simulated by the hard model at chosen parameters, fitted from E_b off by 2 and both
     thresholds off by 1.5: E within 2 %, UCS within 3 % and the curve misfit small (hard re-run)."""

@@ -86,6 +86,7 @@ def test_modulus_and_strength_scale_with_beam_modulus(specimen, base):
     assert double.summary["ucs_mpa"] / base.summary["ucs_mpa"] == pytest.approx(2.0, rel=0.10)
 
 
+@pytest.mark.slow  # 95 s beside another test file (a second UCS run to softening); benchmarks/validation.py runs it
 def test_raising_the_strain_threshold_raises_strength(specimen, base):
     cfg = base.setup.config["beams"]
     stronger = run(specimen, beams={"strain_threshold": 1.5 * cfg["strain_threshold"], "angle_threshold": 1.5 * cfg["angle_threshold"]})

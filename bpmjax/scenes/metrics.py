@@ -36,6 +36,18 @@ FAILURE_DROP = 0.2
 BRANCH_FLOOR = 0.5
 
 
+#: metric of ``ucs_metrics`` (stress unit MPa) -> (name in summaries and targets, factor to that unit)
+LABELS = {"ucs": ("ucs_mpa", 1.0), "young_tangent": ("young_gpa", 1e-3), "young_secant": ("young_secant_gpa", 1e-3),
+          "poisson": ("poisson", 1.0), "peak_strain": ("peak_strain", 1.0),
+          "crack_initiation_stress": ("crack_initiation_mpa", 1.0)}
+
+
+def labelled(m) -> dict:
+    """The metrics ``m`` (keys of ``ucs_metrics``, moduli in MPa; floats or traced arrays) under the names
+    and units of summaries and targets (ucs_mpa, young_gpa (GPa), ...): the one place they are renamed."""
+    return {LABELS[k][0]: v * LABELS[k][1] for k, v in m.items() if k in LABELS}
+
+
 def first_branch_end(stress, broken=None, drop: float = FAILURE_DROP, floor: float = BRANCH_FLOOR) -> int:
     """Index of the last point of the first loading branch (see the module docstring)."""
     sig = np.asarray(stress, float)

@@ -60,7 +60,7 @@ from bpmjax.io.config import SceneError, read_toml, validate_section
 from bpmjax.io.output import RunWriter
 from bpmjax.io.scene import SCHEMA
 from bpmjax.packing.specimen import pack, read_specimen
-from bpmjax.scenes.metrics import CI_FRACTION, ucs_metrics
+from bpmjax.scenes.metrics import CI_FRACTION, labelled, ucs_metrics
 from bpmjax.scenes.plan import Plan, build
 
 QS_WARN = 0.05
@@ -495,12 +495,7 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
     qs = float(np.max(np.abs(top - bot)[sel] / mean[sel])) if np.any(sel) else float("nan")
     cfg = setup.config
     return {
-        "ucs_mpa": m["ucs"],
-        "young_gpa": m["young_tangent"] / 1e3,
-        "young_secant_gpa": m["young_secant"] / 1e3,
-        "poisson": m["poisson"],
-        "peak_strain": m["peak_strain"],
-        "crack_initiation_mpa": m["crack_initiation_stress"],
+        **labelled(m),
         "n_particles": setup.model.spec.n_particles,
         "n_beams": setup.n_beams,
         "broken_fraction": float(curve["broken_beams"][-1]) / max(setup.n_beams, 1),
