@@ -13,6 +13,9 @@ import sys
 from .defaults import DEFAULT_CONFIG, DEFAULT_ROCK, DEFAULT_SWEEP  # noqa: F401 (re-exported for scripts)
 
 
+EXIT_NOT_MET = 4  # the fit ran but a reachable target is outside its tolerance (as `bpmjax ucs`: goal not reached)
+
+
 def _enable_x64():
     """64-bit JAX, always (the command, not the library, sets it; float32 configs stay float32)."""
     import jax
@@ -60,10 +63,12 @@ def _cmd_fit(args) -> int:
         print(f"{k:<12} {m['target']:>10.4g} {m['achieved']:>10.4g} {err}  {m.get('status', '')}")
     print(f"{summary['iterations']} iterations, {summary['simulations']} simulations, "
           f"{summary['forward_equivalents']} forward-run equivalents, {summary['wall_seconds']:.0f} s, "
-          f"converged: {summary['converged']}")
+          f"best of {len(summary['checks'])} hard checks: {summary['best_check']}")
     print(f"wrote {args.out}/params.json, summary.json, history.csv, fit.png, calibrated.toml "
           f"(rerun: bpmjax ucs --config {args.out}/calibrated.toml --out DIR)")
-    return 0
+    print(f"status: {summary['status']}")
+    # a fit that did not meet every reachable target says so in its exit code (outputs are written)
+    return 0 if summary["converged"] else EXIT_NOT_MET
 
 
 def _cmd_sweep(args) -> int:

@@ -58,12 +58,17 @@ from tqdm import tqdm
 from bpmjax.core.errors import InputError
 from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
-from bpmjax.scenes.ucs import build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
+from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
 
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
 from .targets import TargetError
 
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
+QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
+QS_RETRIES = 3
+PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain"}
+# the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
+DIAMETER_RATIO_RANGE = (1.0 / 12.0, 1.0 / 3.0)
 HISTORY_COLUMNS = ("iteration", "loss", "grad_norm", "seconds", "temperature", "youngs_modulus_pa", "strain_threshold",
                    "angle_threshold", "diameter_ratio", "ucs_mpa", "young_gpa", "poisson", "peak_strain")
 
@@ -134,7 +139,7 @@ def soft_metrics(strain, stress, lateral):
 YOUNG_KEYS = {"tangent": ("young", "young_gpa"), "secant": ("young_secant", "young_secant_gpa")}
 
 #: the fit's stages in order; ``FitState.stage`` is the last one done
-STAGES = ("start", "poisson", "scales", "gradient")
+STAGES = ("start", "poisson", "scales", "gradient", "done")
 STATE_FILE = "fit_state.npz"
 
 
@@ -152,7 +157,13 @@ class FitState(NamedTuple):
     corrections of E_b from the hard checks.  forward_seconds: one forward run of the problem (the
     unit of forward_equivalents; None until timed).  u / opt_state: the unconstrained fitted
     parameters and Adam's state (None until the gradient stage starts).  stage: the last stage
-    done (``STAGES``).  converged: every target within tolerance at the last hard check.
+    done (``STAGES``).  converged: every target within tolerance at the best hard check.  checks: every
+    hard-checked point (``values``, ``score``, ``source``, ``quasi_static``, ``within``, ``achieved``,
+    ``verified``; see ``Fitter.score``): the fit returns the best of them (``best_check``), never its last
+    iterate; ``verified`` is False for a point whose figures follow from a checked one by similarity
+    (exact), which the final check runs before it is returned.  speed_factor: the platen speed of every
+    run, as a multiple of the config's (lowered
+    when a hard run fails the UCS scene's quasi-static check; kept for the rest of the fit).
     """
 
     values: dict
@@ -170,16 +181,24 @@ class FitState(NamedTuple):
     opt_state: Any
     stage: str
     converged: bool
+    checks: list
+    speed_factor: float
 
 
 _ARRAYS = ("u", "opt_state")  # saved as arrays; the rest of a FitState as JSON
+
+
+def best_check(checks: list) -> dict | None:
+    """The checked point with the lowest score (the earliest of equals), or None."""
+    return min(checks, key=lambda c: c["score"]) if checks else None
 
 
 def initial_state(values: dict) -> FitState:
     """The state of a fit that has not started, at physical ``values``."""
     return FitState(values={k: float(v) for k, v in values.items()}, reachable={}, history=[], iteration=0,
                     simulations=0, forward_equivalents=0.0, scale_history=[], bias=None, problem_values=None,
-                    e_corr=1.0, forward_seconds=None, u=None, opt_state=None, stage="start", converged=False)
+                    e_corr=1.0, forward_seconds=None, u=None, opt_state=None, stage="start", converged=False,
+                    checks=[], speed_factor=1.0)
 
 
 def save_state(path: str, state: FitState) -> None:
@@ -244,6 +263,7 @@ class Fitter:
                                                                       "angle_threshold", "diameter_ratio",
                                                                       "weibull_modulus")})
         self._setups = {}  # (breakage, diameter ratio) -> base UCSSetup
+        self._results = {}  # check source -> its hard run's UCSResult (this process's checks)
 
     @property
     def values(self) -> dict:
@@ -259,9 +279,10 @@ class Fitter:
         v = self.base_config["beams"][name]
         return float(v[0] if isinstance(v, list) else v)
 
-    def ucs_setup(self, values: dict, breakage: str = "hard"):
+    def ucs_setup(self, values: dict, breakage: str = "hard", speed_factor: float = 1.0):
         """The UCS test at physical ``values``: ``bpmjax.scenes.ucs.build_ucs`` (candidate parameters by
-        similarity), on a base set-up built once per breakage mode and diameter ratio."""
+        similarity), on a base set-up built once per breakage mode and diameter ratio; the platens at
+        ``speed_factor`` times the config's speed (at the config's modulus; similarity scales it)."""
         key = (breakage, float(values["diameter_ratio"]))
         base = self._setups.get(key)
         if base is None:
@@ -271,25 +292,89 @@ class Fitter:
         cand = {k: values[k] for k in ("youngs_modulus", "strain_threshold", "angle_threshold")}
         if base.model.spec.disorder:
             cand["weibull_modulus"] = values["weibull_modulus"]
+        if speed_factor != 1.0:
+            cand["platen_speed"] = base.speed * speed_factor
         return base.with_params(candidate_params(base, cand))
 
-    def hard_run(self, values: dict):
+    def hard_run(self, values: dict, speed_factor: float = 1.0):
         """The truth: a hard-breakage UCS run to softening (bpmjax.scenes.ucs.run_ucs); returns its result.
         (Not counted in any state: the stages count theirs, ``_hard``.)"""
-        return run_ucs(self.ucs_setup(values, "hard"), quasi_static="ignore")
+        return run_ucs(self.ucs_setup(values, "hard", speed_factor), quasi_static="ignore")
 
-    def _hard(self, state: FitState, values: dict):
-        """A hard run at ``values``, counted in ``state``: (next state, result)."""
-        res = self.hard_run(values)
-        return state._replace(simulations=state.simulations + 1, forward_equivalents=state.forward_equivalents + 1.0), res
+    def _hard(self, state: FitState, values: dict, source: str, quasi_static: bool = True):
+        """A hard check at ``values``, counted in ``state``: (next state, result).
+
+        With ``quasi_static`` the check must pass the UCS scene's own quasi-static test
+        (``summary["quasi_static"]``): when it does not, the platens are slowed and the run repeated,
+        up to QS_RETRIES times, aiming at QS_TARGET.  The dynamic stress offset falls with the speed,
+        but not at one rate (measured error ~ speed^0.56 on the 412-sphere default specimen, ~ speed^1.5
+        on a 242-sphere one): the first slow-down assumes error ~ speed (from the last check at the
+        config's speed, if any), the next ones the rate measured between the last two runs.  The lower
+        speed is kept for the rest of the fit (``state.speed_factor``).  Without ``quasi_static`` the run
+        is at ``state.speed_factor`` as it is (it scores as not quasi-static when it is not).  Every check
+        is scored (``score``) and kept in ``state.checks``."""
+        factor = state.speed_factor
+        seen = [(c["speed_factor"], c["quasi_static_error"]) for c in state.checks[-1:]
+                if not c["quasi_static"] and c["speed_factor"] == factor]
+        if quasi_static and seen:
+            factor = self._slower(seen, factor)
+        for attempt in range(QS_RETRIES + 1):
+            res = self.hard_run(values, factor)
+            state = state._replace(simulations=state.simulations + 1, forward_equivalents=state.forward_equivalents + 1.0)
+            qs = res.summary["quasi_static_error"]
+            seen.append((factor, qs))
+            if not quasi_static or res.summary["quasi_static"] or attempt == QS_RETRIES:
+                break
+            new = self._slower(seen, factor)
+            self.log(f"{source}: not quasi-static (platen stresses differ by {qs * 100:.1f} %, limit "
+                     f"{QS_WARN * 100:.0f} %): platen speed x{new:.3g} of the config's, run again")
+            factor = new
+        state = state._replace(speed_factor=factor)
+        self._results[source] = res
+        return self._add_check(state, values, res.summary, source), res
+
+    @staticmethod
+    def _slower(seen, factor):
+        """The next platen speed factor from (factor, quasi-static error) pairs: error ~ factor^a with
+        a = 1 from one pair, from the last two otherwise (within [0.3, 3]); at least x0.7, at most x1/8."""
+        (f1, e1) = seen[-1]
+        a = 1.0
+        if len(seen) >= 2:
+            (f0, e0) = seen[-2]
+            if f0 != f1 and e0 > 0 and e1 > 0:
+                a = float(np.clip(math.log(e0 / e1) / math.log(f0 / f1), 0.3, 3.0))
+        return factor * float(np.clip((QS_TARGET / e1) ** (1.0 / a), 1.0 / 8.0, 0.7))
+
+    def score(self, summary: dict, reachable=None) -> float:
+        """How far a hard run is from the targets: the largest |achieved / target - 1| / tolerance over
+        the targets ``within_tolerance`` judges (<= 1: every one met).  A run that is not quasi-static
+        scores no better than 1 + its error (it cannot be the answer while a quasi-static one exists)."""
+        worst = 0.0
+        for key in self._judged(reachable):
+            err = abs(self.achieved(summary, key) / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
+            worst = max(worst, err if math.isfinite(err) else math.inf)
+        if not summary.get("quasi_static", True):
+            worst = max(worst, 1.0 + summary["quasi_static_error"])
+        return worst
+
+    def _add_check(self, state: FitState, values: dict, summary: dict, source: str, verified: bool = True) -> FitState:
+        """``state`` with one more checked point (its hard run's ``summary``; ``verified`` False: figures
+        predicted by similarity from a checked run), ``converged`` from the best one."""
+        score = self.score(summary, state.reachable)
+        check = {"source": source, "values": dict(values), "score": score, "within": bool(score <= 1.0),
+                 "quasi_static": bool(summary["quasi_static"]), "quasi_static_error": float(summary["quasi_static_error"]),
+                 "speed_factor": state.speed_factor, "verified": verified,
+                 "achieved": {k: self.achieved(summary, k) for k in METRICS}}
+        checks = [*state.checks, check]
+        return state._replace(checks=checks, converged=best_check(checks)["within"])
 
     def achieved(self, summary: dict, key: str) -> float:
         """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
         for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
         return float(summary[self.young_key if key == "young_gpa" else key])
 
-    def _problem(self, values, breakage="soft", strain_end=None):
-        setup = self.ucs_setup(values, breakage)
+    def _problem(self, values, breakage="soft", strain_end=None, speed_factor=1.0):
+        setup = self.ucs_setup(values, breakage, speed_factor)
         end = strain_end or self.options.past_peak * self.peak_target
         every = max(1, int(math.ceil(end / setup.strain_per_step / self.options.n_points)))
         return UCSProblem(setup, self.options.n_points, every)
@@ -301,7 +386,7 @@ class Fitter:
         state = state._replace(stage="poisson")
         if t.poisson is None or "diameter_ratio" not in self.options.fit:
             return state
-        lo, hi = 1.0 / 12.0, 1.0 / 3.0
+        lo, hi = DIAMETER_RATIO_RANGE
         cost = {"simulations": state.simulations, "forward_equivalents": state.forward_equivalents}
 
         def nu_at(beta):
@@ -370,48 +455,61 @@ class Fitter:
         # Broyden's method in logs: x = (log E_b, log k), r = (log E/E_t, log UCS/UCS_t); the
         # first Jacobian is what the two scalings say ([[1, 0], [1, 1]]: E ~ E_b, UCS ~ E_b k),
         # the updates learn how far pre-peak damage couples E to k on this specimen.
-        res, x_prev, r_prev = None, None, None
+        # Two passes: first at the config's platen speed (fast, usually not quasi-static: cheap runs
+        # to get near), then, unless its best check already was, quasi-static checks (slower platens,
+        # ``_hard``) from that best point on, with the Jacobian learnt so far.
         jac = np.array([[1.0, 0.0], [1.0, 1.0]])
         scaled = ("youngs_modulus", "strain_threshold", "angle_threshold")
         base = {k: state.values[k] for k in scaled}
-        x = np.zeros(2)
-        rows = []
-        for n in range(self.options.scale_runs):
-            state, res = self._hard(state, state.values)
-            s = res.summary
-            young = self.achieved(s, "young_gpa")
-            row = {"run": n + 1, **{k: state.values[k] for k in scaled},
-                   **{k: float(s[k]) for k in dict.fromkeys(("young_gpa", self.young_key, "ucs_mpa", "peak_strain", "poisson"))}}
-            rows.append(row)
-            state = state._replace(scale_history=list(rows))
-            self.log(f"scale run {n + 1}: E = {young:.2f} GPa ({self.targets.young_kind}), UCS = {s['ucs_mpa']:.1f} MPa")
-            if not (math.isfinite(young) and young > 0 and s["ucs_mpa"] > 0):
-                break
-            r = np.array([math.log(young / young_t) if scale_e else 0.0,
-                          math.log(s["ucs_mpa"] / ucs_t) if scale_k else 0.0])
-            e_ok = not scale_e or self._within("young_gpa", young, young_t)
-            u_ok = not scale_k or self._within("ucs_mpa", s["ucs_mpa"], ucs_t)
-            if (e_ok and u_ok) or n + 1 == self.options.scale_runs:
-                break
-            if x_prev is not None:
-                dx, dr = x - x_prev, r - r_prev
-                if dx @ dx > 0:
-                    jac = jac + np.outer(dr - jac @ dx, dx) / (dx @ dx)
-            on = np.array([scale_e, scale_k])
-            step = np.zeros(2)
-            sub = jac[np.ix_(on, on)]
-            try:
-                step[on] = -np.linalg.solve(sub, r[on])
-            except np.linalg.LinAlgError:
-                step[on] = -r[on]
-            step = np.clip(step, -5.0, 5.0)  # never more than a factor e^5 in one run
-            x_prev, r_prev, x = x, r, x + step
-            values = dict(state.values, youngs_modulus=base["youngs_modulus"] * math.exp(x[0]))
-            for name in ("strain_threshold", "angle_threshold"):
-                values[name] = float(np.clip(base[name] * math.exp(x[1]), *BOUNDS[name]))
-            state = state._replace(values=values)
-        if res is not None:
-            state = state._replace(converged=self.within_tolerance(res.summary, state.reachable))
+        rows, res = [], None
+        on = np.array([scale_e, scale_k])
+        for quasi_static in (False, True):
+            best = best_check(state.checks)
+            if quasi_static and best is not None:
+                if best["quasi_static"]:
+                    break
+                state = state._replace(values=dict(best["values"]))
+                res = None
+            x = np.array([math.log(state.values["youngs_modulus"] / base["youngs_modulus"]),
+                          math.log(state.values["strain_threshold"] / base["strain_threshold"])])
+            x_prev = r_prev = None
+            for n in range(self.options.scale_runs):
+                label = f"scale run {len(rows) + 1}"
+                state, res = self._hard(state, state.values, label, quasi_static=quasi_static)
+                s = res.summary
+                young = self.achieved(s, "young_gpa")
+                row = {"run": len(rows) + 1, **{k: state.values[k] for k in scaled},
+                       **{k: float(s[k]) for k in dict.fromkeys(("young_gpa", self.young_key, "ucs_mpa", "peak_strain",
+                                                                 "poisson", "quasi_static_error"))},
+                       "platen_speed_factor": state.speed_factor}
+                rows.append(row)
+                state = state._replace(scale_history=list(rows))
+                self.log(f"{label}: E = {young:.2f} GPa ({self.targets.young_kind}), UCS = {s['ucs_mpa']:.1f} MPa, "
+                         f"platen stresses within {s['quasi_static_error'] * 100:.1f} %")
+                if not (math.isfinite(young) and young > 0 and s["ucs_mpa"] > 0):
+                    break
+                r = np.array([math.log(young / young_t) if scale_e else 0.0,
+                              math.log(s["ucs_mpa"] / ucs_t) if scale_k else 0.0])
+                e_ok = not scale_e or self._within("young_gpa", young, young_t)
+                u_ok = not scale_k or self._within("ucs_mpa", s["ucs_mpa"], ucs_t)
+                if (e_ok and u_ok) or n + 1 == self.options.scale_runs:
+                    break
+                if x_prev is not None:
+                    dx, dr = x - x_prev, r - r_prev
+                    if dx @ dx > 0:
+                        jac = jac + np.outer(dr - jac @ dx, dx) / (dx @ dx)
+                step = np.zeros(2)
+                sub = jac[np.ix_(on, on)]
+                try:
+                    step[on] = -np.linalg.solve(sub, r[on])
+                except np.linalg.LinAlgError:
+                    step[on] = -r[on]
+                step = np.clip(step, -5.0, 5.0)  # never more than a factor e^5 in one run
+                x_prev, r_prev, x = x, r, x + step
+                values = dict(state.values, youngs_modulus=base["youngs_modulus"] * math.exp(x[0]))
+                for name in ("strain_threshold", "angle_threshold"):
+                    values[name] = float(np.clip(base[name] * math.exp(x[1]), *BOUNDS[name]))
+                state = state._replace(values=values)
         return state, res
 
     # ------------------------------------------------------------ stage 3: gradients
@@ -468,20 +566,18 @@ class Fitter:
     def fitted_names(self):
         return [k for k in ("strain_threshold", "angle_threshold", "weibull_modulus") if k in self.options.fit]
 
+    def _judged(self, reachable=None):
+        """The targets a fit is judged on: those given, reachable, and fitted (Poisson's ratio only
+        when the diameter ratio is fitted)."""
+        unreachable = self.unreachable(reachable)
+        return [key for key in METRICS if getattr(self.targets, key) is not None and key not in unreachable
+                and not (key == "poisson" and "diameter_ratio" not in self.options.fit)]
+
     def within_tolerance(self, summary, reachable=None) -> bool:
         """Whether a hard run's summary meets every target (E of the target's kind); ``reachable``:
         the Poisson stage's range (default: the state's)."""
-        t = self.targets
-        unreachable = self.unreachable(reachable)
-        for key in METRICS:
-            target = getattr(t, key)
-            if target is None or (key == "poisson" and "poisson" in unreachable):
-                continue
-            if key == "poisson" and "diameter_ratio" not in self.options.fit:
-                continue
-            if not self._within(key, self.achieved(summary, key), target):
-                return False
-        return True
+        return all(self._within(key, self.achieved(summary, key), getattr(self.targets, key))
+                   for key in self._judged(reachable))
 
     def _within(self, key, achieved, target) -> bool:
         return abs(achieved / target - 1.0) <= _tolerance(self.targets, key)
@@ -517,7 +613,7 @@ class Fitter:
         # the strain grid and the step count are the same and nothing but the iteration moves
         problem_values = state.problem_values or dict(state.values)
         state = state._replace(problem_values=problem_values)
-        prob = self._problem(problem_values, opts.breakage)
+        prob = self._problem(problem_values, opts.breakage, speed_factor=state.speed_factor)
         grid_stress = None
         if self.curve is not None:
             grid = prob.strain_grid()
@@ -592,21 +688,23 @@ class Fitter:
                 bar.set_postfix_str(f"loss={value:.3g} E={row['young_gpa']:.1f} GPa nu={row['poisson']:.3f} UCS={row['ucs_mpa']:.1f} MPa")
             last_hard = None
             if (it + 1) % opts.check_every == 0 or it + 1 == opts.iterations:
-                state, last_hard = self._hard(state, state.values)
+                source = f"iteration {it + 1}"
+                state, last_hard = self._hard(state, state.values, source)
                 hard = dict(last_hard.summary)
                 row.update({f"hard_{k}": float(hard[k]) for k in dict.fromkeys((*METRICS, self.young_key))})
                 young = self.achieved(hard, "young_gpa")
                 if young_t is not None and young > 0:
                     # similarity (exact): the run at E_b x young_t / E gives E = young_t and every stress
-                    # scaled alike; the correction is kept, the final report re-runs it for real
+                    # scaled alike; the corrected point is a check of its own (unverified: the final
+                    # check runs it before it can be returned)
                     fix = young_t / young
                     if abs(fix - 1.0) > 1e-6:
                         values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
                         state = state._replace(e_corr=state.e_corr * fix, values=values)
                         for k in ("young_gpa", "young_secant_gpa", "ucs_mpa"):
                             hard[k] *= fix
+                        state = self._add_check(state, values, hard, f"{source}, E_b by similarity", verified=False)
                         last_hard = None
-                state = state._replace(converged=self.within_tolerance(hard, state.reachable))
             history.append(row)
             state = state._replace(history=list(history))
             if save is not None:
@@ -616,6 +714,27 @@ class Fitter:
         if bar is not None:
             bar.close()
         return state, last_hard
+
+    def final_check(self, state: FitState):
+        """The best checked point and its hard run: (state, result).  An unverified best (figures by
+        similarity) is run first and replaced by its real figures; a best checked in an earlier process
+        (a resume) is run again (runs repeat bit for bit).  With no check yet, the current values are run."""
+        for _ in range(len(state.checks) + 1):
+            best = best_check(state.checks)
+            if best is None:
+                return self._hard(state, state.values, "final check")
+            res = self._results.get(best["source"])
+            if res is not None and best["verified"]:
+                return state, res
+            if best["verified"]:  # checked in an earlier process: the same run again
+                res = self.hard_run(best["values"], best["speed_factor"])
+                self._results[best["source"]] = res
+                return state._replace(simulations=state.simulations + 1,
+                                      forward_equivalents=state.forward_equivalents + 1.0), res
+            rest = [c for c in state.checks if c is not best]
+            state = state._replace(checks=rest)
+            state, _ = self._hard(state, best["values"], best["source"].replace("by similarity", "run"))
+        raise AssertionError("unreachable: every pass removes or returns a check")
 
     def _forward(self, state: FitState, prob, u, temperature):
         """One forward run of the problem at ``u`` (compiled first, then timed): (next state, its curve)."""
@@ -649,21 +768,22 @@ class Fitter:
             self.state = s
             save_state(state_path, s)
 
-        final = None
         if state.stage == "start":
             state = self.fit_poisson(state)
             save(state)
         if state.stage == "poisson":
-            state, scaled = self.fit_scales(state)
+            state, _ = self.fit_scales(state)
             save(state)  # a resume starts after stages 1-2
             if state.converged:
                 self.log("every target within tolerance after the scaling stage: no gradient iteration needed")
-                final = scaled
-        if final is None:
-            state, final = self.fit_gradients(state, save=save, progress=progress)
-        if final is None:
-            state, final = self._hard(state, state.values)  # the truth: hard breakage
-        self.state = state
+        if not state.converged:
+            state, _ = self.fit_gradients(state, save=save, progress=progress)
+        # the answer is the best hard-checked point, never the last iterate
+        state, final = self.final_check(state)
+        best = best_check(state.checks)
+        state = state._replace(values=dict(best["values"]), stage="done")
+        save(state)
+        self.log(f"best check: {best['source']} (score {best['score']:.3g}; <= 1: every judged target met)")
         return self._report(out_dir, final, state, time.perf_counter() - t_start)
 
     def _report(self, out_dir, final, state: FitState, wall):
@@ -683,26 +803,45 @@ class Fitter:
                 entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
             if key in unreachable:
                 entry["reachable_range"] = unreachable[key]
-                entry["status"] = "unreachable: outside the range the beam network can give (lower the diameter ratio bound or accept)"
+                entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
+                                   f"{unreachable[key][1]:.3f} over diameter ratios {DIAMETER_RATIO_RANGE[0]:.3f} to "
+                                   f"{DIAMETER_RATIO_RANGE[1]:.3f}; the nearest end is kept and the other targets fitted")
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             metrics[key] = entry
+        best = best_check(state.checks)
+        missed = [k for k in self._judged(state.reachable) if metrics[k]["status"] != "within tolerance"]
+        if not s["quasi_static"]:
+            status = (f"failed: the best check is not quasi-static (platen stresses differ by "
+                      f"{s['quasi_static_error'] * 100:.1f} %) after {QS_RETRIES} slower runs")
+        elif missed:
+            status = f"failed: outside tolerance: {', '.join(missed)} (best of {len(state.checks)} hard checks: {best['source']})"
+        else:
+            status = "converged: every reachable target within tolerance"
+            if unreachable:
+                status += f" ({', '.join(unreachable)} unreachable)"
         summary = {
+            "status": status,
             "metrics": metrics,
             "iterations": state.iteration,
             "simulations": state.simulations,
             "forward_equivalents": round(state.forward_equivalents, 2),
             "wall_seconds": wall,
-            "converged": bool(state.converged),
+            "converged": status.startswith("converged"),
+            "best_check": best["source"],
+            "checks": [{k: v for k, v in c.items()} for c in state.checks],
+            "platen_speed_factor": best["speed_factor"],
             "scale_runs": state.scale_history,
             "hard_rerun": {k: s[k] for k in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain",
-                                              "quasi_static_error", "n_particles", "n_beams", "steps")},
+                                              "quasi_static_error", "quasi_static", "n_particles", "n_beams", "steps")},
+            "platen_speed_m_s": final.setup.speed,
             "units": "ucs MPa, young GPa, strains as fractions",
         }
         units = {"youngs_modulus": "Pa", "strain_threshold": "1", "angle_threshold": "rad", "diameter_ratio": "1",
                  "weibull_modulus": "1"}
         params = {k: {"value": float(v), "unit": units[k], "fitted": k in self.options.fit,
-                      "bounds": list(BOUNDS[k])} for k, v in state.values.items()}
+                      "bounds": list(DIAMETER_RATIO_RANGE if k == "diameter_ratio" else BOUNDS[k])}
+                  for k, v in state.values.items()}
         params["youngs_modulus"]["fitted"] = "youngs_modulus" in self.options.fit
         cfg = config_of(final.setup)  # the parameters, platen speed and time step of the final run, written out
         spec_path = os.path.join(out_dir, "specimen.h5")
@@ -722,20 +861,21 @@ class Fitter:
             w.writeheader()
             w.writerows(history)
         try:
-            self._plot(out_dir, final, history)
+            self._plot(out_dir, final, history, state.checks, status)
         except ImportError:
             pass
         return summary, params, final
 
-    def _plot(self, out_dir, final, history):
+    def _plot(self, out_dir, final, history, checks, status):
         import matplotlib  # noqa: PLC0415 (optional extra)
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
-        fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+        fig, ax = plt.subplots(1, 2, figsize=(12, 4.6))
         c = final.curve
-        ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"], label="simulated (hard re-run)")
+        best = best_check(checks)
+        ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"], label=f"simulated: best check ({best['source']})")
         if self.curve is not None:
             ax[0].plot(self.curve.axial_strain * 100, self.curve.axial_stress_mpa, "k--", label="lab curve")
         t = self.targets
@@ -747,10 +887,22 @@ class Fitter:
         ax[0].set_xlabel("axial strain (%)")
         ax[0].set_ylabel("axial stress (MPa)")
         ax[0].legend(fontsize=8)
-        if history:
-            ax[1].semilogy([h["iteration"] for h in history], [max(h["loss"], 1e-12) for h in history], "o-")
-        ax[1].set_xlabel("iteration")
-        ax[1].set_ylabel("loss (soft model)")
+        # every hard check: each judged target's error in units of its tolerance (the band is +-1)
+        judged = [k for k in METRICS if getattr(t, k) is not None]
+        xs = np.arange(1, len(checks) + 1)
+        for j, key in enumerate(judged):
+            err = [(ch["achieved"][key] / getattr(t, key) - 1.0) / _tolerance(t, key) for ch in checks]
+            ax[1].plot(xs, err, "o-", color=f"C{j}", label=PLOT_LABELS[key])
+        ax[1].axhspan(-1, 1, color="0.9", label="within tolerance")
+        k = checks.index(best) + 1
+        ax[1].axvline(k, color="k", lw=0.8, ls="--", label="returned (best)")
+        ax[1].set_xticks(xs, [ch["source"].replace("scale run ", "s").replace("iteration ", "it").split(",")[0]
+                              for ch in checks], fontsize=7)
+        ax[1].set_xlabel("hard check (s: scaling run, it: gradient iteration)")
+        ax[1].set_ylabel("(achieved / target - 1) / tolerance")
+        ax[1].set_yscale("symlog", linthresh=1.0)
+        ax[1].legend(fontsize=8)
+        fig.suptitle(status, fontsize=9, color="C2" if status.startswith("converged") else "C3")
         fig.tight_layout()
         fig.savefig(os.path.join(out_dir, "fit.png"), dpi=110)
         plt.close(fig)

@@ -57,6 +57,7 @@ def test_similarity_stress_scales_exactly_with_beam_modulus(specimen):
     np.testing.assert_allclose(np.asarray(b["lateral_strain"]), np.asarray(a["lateral_strain"]), rtol=1e-9, atol=1e-15)
 
 
+@pytest.mark.slow  # 183 s beside another test file (a reverse-mode gradient compiles in ~55 s); benchmarks/validation.py runs it
 def test_loss_gradient_matches_finite_differences(specimen):
     """d(loss)/d(u) of the soft-mode loss against central differences (float64, relative 1e-4).
 
@@ -170,7 +171,12 @@ def test_summary_targets_of_a_shipped_rock(medium, tmp_path):
     summary, params, final = f.run(str(tmp_path), progress=False)
     for key in ("young_gpa", "ucs_mpa"):
         assert abs(summary["metrics"][key]["relative_error"]) <= 0.03, (key, summary["metrics"][key])
-    assert summary["converged"]
+    assert summary["converged"] and summary["status"].startswith("converged")
+    # the answer is the best of the hard checks, and a quasi-static run (the config's 0.4 m/s is not)
+    best = min(summary["checks"], key=lambda c: c["score"])
+    assert summary["best_check"] == best["source"] and final.summary["quasi_static"]
+    assert summary["metrics"]["ucs_mpa"]["achieved"] == final.summary["ucs_mpa"] == best["achieved"]["ucs_mpa"]
+    assert params["strain_threshold"]["value"] == best["values"]["strain_threshold"]
 
 
 def _parabola_curve(n=160):
@@ -257,3 +263,62 @@ def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path
     assert runs and runs[-1]["young_secant_gpa"] == pytest.approx(s["young_secant_gpa"], rel=1e-6)
     # the scaling steered the secant modulus onto its target
     assert abs(e["relative_error"]) <= e["tolerance"], summary
+
+
+class _StandIn:
+    """A hard run's result in closed form (no simulation): E = c E_b, UCS = c E_b k (k the threshold scale),
+    plus a dynamic offset: the platen-stress error is 0.2 x the speed factor (quasi-static below 0.25)."""
+
+    def __init__(self, values, speed_factor, e0, t0):
+        k = values["strain_threshold"] / t0
+        young = 40.0 * values["youngs_modulus"] / e0
+        qs = 0.2 * speed_factor
+        self.summary = {"young_gpa": young, "young_secant_gpa": 0.9 * young, "ucs_mpa": 100.0 * young / 40.0 * k ** 0.9,
+                        "poisson": 0.15, "peak_strain": 3e-3 * k, "quasi_static_error": qs, "quasi_static": qs <= 0.05}
+
+
+def _stand_in_fitter(specimen, targets, runs):
+    f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    e0, t0 = f.values["youngs_modulus"], f.values["strain_threshold"]
+    f.hard_run = lambda values, speed_factor=1.0: _StandIn(values, speed_factor, e0, t0)
+    return f
+
+
+def test_checks_are_quasi_static_and_the_best_one_is_returned(specimen):
+    """The scaling stage's hard checks against a closed-form stand-in: a check that fails the quasi-static
+    test is rerun slower (and the lower speed kept); the fit returns its best check, not its last."""
+    from calibrate.fit import QS_TARGET, best_check, initial_state
+
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=4)
+    state, res = f.fit_scales(initial_state(f.values))
+    fast = [c for c in state.checks if c["speed_factor"] == 1.0]
+    slow = [c for c in state.checks if c["speed_factor"] != 1.0]
+    # the first pass (config speed, error 20 %) gets near; none of its checks counts as met
+    assert fast and not any(c["quasi_static"] or c["within"] for c in fast)
+    # the second pass starts from its best and slows the platens by QS_TARGET / 20 % (error ~ speed here)
+    assert slow and all(c["quasi_static"] for c in slow)
+    assert state.speed_factor == pytest.approx(QS_TARGET / 0.2)
+    assert slow[0]["values"] == min(fast, key=lambda c: c["score"])["values"]
+    assert state.simulations == len(state.checks)  # the speed law hit at once: no rerun
+    assert state.converged and best_check(state.checks) in slow and best_check(state.checks)["within"]
+    # the best check is returned even when later points are worse: append a worse, unverified one
+    worse = dict(state.checks[-1], source="iteration 4, E_b by similarity", score=5.0, within=False, verified=False)
+    state2, final = f.final_check(state._replace(checks=[*state.checks, worse]))
+    assert final is res and state2.simulations == state.simulations  # nothing rerun: the best ran in this process
+    # an unverified best is run before it is returned, and replaced by its real figures
+    good = dict(state.checks[-1], source="iteration 8, E_b by similarity", score=0.0, verified=False)
+    state3, final3 = f.final_check(state._replace(checks=[*state.checks, good]))
+    assert state3.simulations == state.simulations + 1
+    assert [c["source"] for c in state3.checks][-1] == "iteration 8, E_b run" and state3.checks[-1]["verified"]
+    assert final3.summary == f.hard_run(good["values"], state.speed_factor).summary
+
+
+def test_a_fit_that_misses_says_so(specimen):
+    """One scaling run cannot meet a far target: not converged, and the score says how far (x tolerance)."""
+    from calibrate.fit import best_check, initial_state
+
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=80.0, ucs_mpa=150.0), runs=1)
+    state, _ = f.fit_scales(initial_state(f.values))
+    best = best_check(state.checks)
+    assert not state.converged and not best["within"]
+    assert best["score"] == pytest.approx(abs(40.0 / 80.0 - 1.0) / 0.03)  # E: -50 % at a 3 % tolerance

@@ -161,14 +161,27 @@ def _loss_fn(model, s0, load, checkpoints):
 E0, EPS0 = 1e10, 1e-3
 
 
+class _Grads(dict):
+    """Gradients of the plain and the checkpointed loop, each compiled once, when first asked for."""
+
+    def __init__(self, cantilever):
+        super().__init__()
+        self.cantilever = cantilever
+
+    def __missing__(self, checkpoints):
+        model, params, s0, load = self.cantilever
+        g = self[checkpoints] = jax.jit(jax.grad(_loss_fn(model, s0, load, checkpoints), argnums=(0, 1)))(E0, EPS0, params)
+        return g
+
+
 @pytest.fixture(scope="module")
 def rollout_grads(soft_cantilever):
-    """Gradients of the plain and the checkpointed loop, each compiled once."""
-    model, params, s0, load = soft_cantilever
-    return {c: jax.jit(jax.grad(_loss_fn(model, s0, load, c), argnums=(0, 1)))(E0, EPS0, params) for c in (None, 4)}
+    return _Grads(soft_cantilever)
 
 
-@pytest.mark.parametrize("checkpoints", [None, 4])
+# the plain loop's gradient compiles in about 70 s beside another test file: slow (benchmarks/validation.py
+# runs it); the checkpointed loop (what the calibration uses) stays in the default run
+@pytest.mark.parametrize("checkpoints", [pytest.param(None, marks=pytest.mark.slow), 4])
 def test_rollout_gradient_matches_finite_differences(soft_cantilever, rollout_grads, checkpoints):
     model, params, s0, load = soft_cantilever
     loss = _loss_fn(model, s0, load, checkpoints)
@@ -185,6 +198,7 @@ def test_rollout_gradient_matches_finite_differences(soft_cantilever, rollout_gr
         np.testing.assert_allclose(float(g[k]), float(fd), rtol=1e-5)
 
 
+@pytest.mark.slow  # needs the plain loop's gradient (above)
 def test_checkpointed_equals_plain(rollout_grads):
     np.testing.assert_allclose(np.asarray(rollout_grads[None]), np.asarray(rollout_grads[4]), rtol=1e-10)
 

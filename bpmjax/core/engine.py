@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from bpmjax.core import beams
 from bpmjax.contacts import stage as contact_stage
@@ -147,6 +148,17 @@ def init(model, params, position, velocity=None, angular_velocity=None, quaterni
     position (N,3) m; velocity, angular_velocity (N,3); quaternion (N,4) (identity by default).
     Compiled (the first neighbour-list build would otherwise run op by op).
     """
+    # the defaults made here as arrays: every call has one argument structure, so a state built at
+    # rest and one rebuilt with other parameters (a calibration candidate) share one compiled init
+    dtype = model.spec.dtype
+    n = np.shape(position)[0]
+    zeros = np.zeros((n, 3), dtype)
+    velocity = zeros if velocity is None else velocity
+    angular_velocity = zeros if angular_velocity is None else angular_velocity
+    if quaternion is None:
+        quaternion = np.zeros((n, 4), dtype)
+        quaternion[:, 0] = 1.0
+    damage = np.zeros((model.spec.n_beams,), dtype) if damage is None else damage
     return _init_jit(model, params, position, velocity, angular_velocity, quaternion, damage)
 
 
