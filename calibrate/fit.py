@@ -66,6 +66,7 @@ from .targets import TargetError
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
+QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 DIAMETER_RATIO_RANGE = (1.0 / 12.0, 1.0 / 3.0)
@@ -307,9 +308,10 @@ class Fitter:
         With ``quasi_static`` the check must pass the UCS scene's own quasi-static test
         (``summary["quasi_static"]``): when it does not, the platens are slowed and the run repeated,
         up to QS_RETRIES times, aiming at QS_TARGET.  The dynamic stress offset falls with the speed,
-        but not at one rate (measured error ~ speed^0.56 on the 412-sphere default specimen, ~ speed^1.5
-        on a 242-sphere one): the first slow-down assumes error ~ speed (from the last check at the
-        config's speed, if any), the next ones the rate measured between the last two runs.  The lower
+        but not at one rate (measured error ~ speed^0.56 and ^0.66 on the 412-sphere default specimen,
+        ~ speed^1.5 on a 242-sphere one): the first slow-down assumes the slow rate QS_SPEED_EXPONENT
+        (from the last check at the config's speed, if any: one slow run rather than two), the next
+        ones the rate measured between the last two runs.  The lower
         speed is kept for the rest of the fit (``state.speed_factor``).  Without ``quasi_static`` the run
         is at ``state.speed_factor`` as it is (it scores as not quasi-static when it is not).  Every check
         is scored (``score``) and kept in ``state.checks``."""
@@ -336,9 +338,10 @@ class Fitter:
     @staticmethod
     def _slower(seen, factor):
         """The next platen speed factor from (factor, quasi-static error) pairs: error ~ factor^a with
-        a = 1 from one pair, from the last two otherwise (within [0.3, 3]); at least x0.7, at most x1/8."""
+        a = QS_SPEED_EXPONENT from one pair, from the last two otherwise (within [0.3, 3]); at least x0.7,
+        at most x1/8."""
         (f1, e1) = seen[-1]
-        a = 1.0
+        a = QS_SPEED_EXPONENT
         if len(seen) >= 2:
             (f0, e0) = seen[-2]
             if f0 != f1 and e0 > 0 and e1 > 0:

@@ -287,7 +287,7 @@ def _stand_in_fitter(specimen, targets, runs):
 def test_checks_are_quasi_static_and_the_best_one_is_returned(specimen):
     """The scaling stage's hard checks against a closed-form stand-in: a check that fails the quasi-static
     test is rerun slower (and the lower speed kept); the fit returns its best check, not its last."""
-    from calibrate.fit import QS_TARGET, best_check, initial_state
+    from calibrate.fit import QS_SPEED_EXPONENT, QS_TARGET, best_check, initial_state
 
     f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=4)
     state, res = f.fit_scales(initial_state(f.values))
@@ -295,9 +295,9 @@ def test_checks_are_quasi_static_and_the_best_one_is_returned(specimen):
     slow = [c for c in state.checks if c["speed_factor"] != 1.0]
     # the first pass (config speed, error 20 %) gets near; none of its checks counts as met
     assert fast and not any(c["quasi_static"] or c["within"] for c in fast)
-    # the second pass starts from its best and slows the platens by QS_TARGET / 20 % (error ~ speed here)
+    # the second pass starts from its best and slows the platens by (QS_TARGET / 20 %)^(1/a), at most x1/8
     assert slow and all(c["quasi_static"] for c in slow)
-    assert state.speed_factor == pytest.approx(QS_TARGET / 0.2)
+    assert state.speed_factor == pytest.approx(max(1.0 / 8.0, (QS_TARGET / 0.2) ** (1.0 / QS_SPEED_EXPONENT)))
     assert slow[0]["values"] == min(fast, key=lambda c: c["score"])["values"]
     assert state.simulations == len(state.checks)  # the speed law hit at once: no rerun
     assert state.converged and best_check(state.checks) in slow and best_check(state.checks)["within"]
