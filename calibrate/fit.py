@@ -473,6 +473,10 @@ class Fitter:
                     break
                 state = state._replace(values=dict(best["values"]))
                 res = None
+                # a fresh Jacobian: the fast runs' coupling is not the quasi-static one (measured on
+                # the default job: the same point gave UCS 198.8 MPa fast and 170.7 MPa quasi-static);
+                # d log UCS / d log k = 0.89 measured over disorder seeds
+                jac = np.array([[1.0, 0.0], [1.0, 0.89]])
             x = np.array([math.log(state.values["youngs_modulus"] / base["youngs_modulus"]),
                           math.log(state.values["strain_threshold"] / base["strain_threshold"])])
             x_prev = r_prev = None
@@ -507,7 +511,8 @@ class Fitter:
                     step[on] = -np.linalg.solve(sub, r[on])
                 except np.linalg.LinAlgError:
                     step[on] = -r[on]
-                step = np.clip(step, -5.0, 5.0)  # never more than a factor e^5 in one run
+                # never more than a factor e^5 in one run (e^0.5 in the quasi-static pass: near already)
+                step = np.clip(step, -0.5, 0.5) if quasi_static else np.clip(step, -5.0, 5.0)
                 x_prev, r_prev, x = x, r, x + step
                 values = dict(state.values, youngs_modulus=base["youngs_modulus"] * math.exp(x[0]))
                 for name in ("strain_threshold", "angle_threshold"):
