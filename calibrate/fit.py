@@ -13,7 +13,8 @@ The fit runs in three stages, each using what the physics gives for free:
    a linear quasi-static network): with both thresholds times k the curve up to failure
    becomes k sigma(eps/k), so k sets UCS.  Broyden's method in (log E_b, log k) on the
    hard model, starting from that Jacobian, meets E and UCS in a few hard runs (the
-   Jacobian only has to learn how far pre-peak damage couples E to k).
+   Jacobian only has to learn how far pre-peak damage couples E to k), first at the config's
+   platen speed, then quasi-statically from the best point found.
 3. **Shape by gradients** (when the targets are not met yet, or a curve is given).
    Adam (optax, clipped) on the unconstrained thresholds (and optionally the Weibull
    modulus) through the UCS run, E_b kept at the best closed-form factor inside the loss
@@ -35,9 +36,12 @@ The fit's evolving state is one value, :class:`FitState`: each stage takes it an
 next one, and ``DIR/fit_state.npz`` holds it whole (``save_state`` / ``load_state``), so that
 ``run(resume=True)`` continues at the stage and iteration it stopped at.
 
-The truth is the hard model: the final parameters are re-run with hard breakage
-and the report (``summary.json``) gives target, achieved and relative error from
-that run.
+The truth is the hard model, run quasi-statically: every hard run is a *check*, scored by its worst
+target error in units of the tolerance (``Fitter.score``); the fit returns its best check, never its
+last iterate, and only a check that passes the UCS scene's quasi-static test can be met (the scaling
+stage's second pass slows the platens until it does, ``Fitter._hard``).  The report (``summary.json``)
+gives the status, target, achieved and relative error from that check, and every check; the command's
+exit code says whether every reachable target was met.
 """
 from __future__ import annotations
 
@@ -898,9 +902,14 @@ class Fitter:
         # every hard check: each judged target's error in units of its tolerance (the band is +-1)
         judged = [k for k in METRICS if getattr(t, k) is not None]
         xs = np.arange(1, len(checks) + 1)
+        qs = np.array([ch["quasi_static"] for ch in checks])
         for j, key in enumerate(judged):
-            err = [(ch["achieved"][key] / getattr(t, key) - 1.0) / _tolerance(t, key) for ch in checks]
-            ax[1].plot(xs, err, "o-", color=f"C{j}", label=PLOT_LABELS[key])
+            err = np.array([(ch["achieved"][key] / getattr(t, key) - 1.0) / _tolerance(t, key) for ch in checks])
+            ax[1].plot(xs, err, "-", color=f"C{j}", label=PLOT_LABELS[key])
+            ax[1].plot(xs[qs], err[qs], "o", color=f"C{j}")
+            ax[1].plot(xs[~qs], err[~qs], "o", mfc="none", color=f"C{j}")
+        if not qs.all():
+            ax[1].plot([], [], "o", mfc="none", color="0.3", label="not quasi-static (cannot be returned)")
         ax[1].axhspan(-1, 1, color="0.9", label="within tolerance")
         k = checks.index(best) + 1
         ax[1].axvline(k, color="k", lw=0.8, ls="--", label="returned (best)")
@@ -909,6 +918,7 @@ class Fitter:
         ax[1].set_xlabel("hard check (s: scaling run, it: gradient iteration)")
         ax[1].set_ylabel("(achieved / target - 1) / tolerance")
         ax[1].set_yscale("symlog", linthresh=1.0)
+        ax[1].set_yticks([-100, -10, -1, 0, 1, 10, 100], ["-100", "-10", "-1", "0", "1", "10", "100"])
         ax[1].legend(fontsize=8)
         fig.suptitle(status, fontsize=9, color="C2" if status.startswith("converged") else "C3")
         fig.tight_layout()
