@@ -132,7 +132,8 @@ def test_cantilever_tip_load(cantilever):
 
     dt, _ = choose_time_step(model, params, engine.init(model, params, x), "auto", 0.9)
     params = params._replace(dt=jnp.asarray(dt))
-    s, meas = _static_solve(model, params, x, 160000)
+    # measured: the tip deflection is within 8e-7 of its closed form after 60,000 steps (1.5e-5 after 40,000)
+    s, meas = _static_solve(model, params, x, 60000)
     tip = np.asarray(s.position[-1]) - x[-1]
     deflection = tip @ load_dir
     expected = P * L**3 / (3 * E * inertia)
@@ -170,7 +171,8 @@ def _energy_drift(model, params, s0, dt, t_end):
     return np.max(np.abs(total - e0)) / e0
 
 
-@pytest.mark.parametrize("precision", ["float64", "float32"])
+# float32: 47 s beside another test file; slow (benchmarks/validation.py runs it), float64 stays
+@pytest.mark.parametrize("precision", ["float64", pytest.param("float32", marks=pytest.mark.slow)])
 def test_energy_conservation_converges_as_dt_squared(precision):
     x, r, pairs = jittered_block(3, seed=3)
     model = build_model(x, r, pairs, breakage="off", precision=precision)

@@ -70,6 +70,7 @@ def test_soft_breakage_tends_to_hard():
     assert gaps[-1] < 0.01
 
 
+@pytest.mark.slow  # 65 s beside another test file (a reverse-mode gradient compile); benchmarks/validation.py runs it
 def test_straight_through_is_hard_forward_with_a_useful_derivative():
     """Forward: bit for bit the hard model. Backward: finite, and the sign of a hard finite difference."""
     speed, dt = 0.05, 1e-7

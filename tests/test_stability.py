@@ -307,6 +307,7 @@ def test_flyrock_leaves_the_neighbour_grid_and_comes_back():
 
 
 # ====================================================================== 8. UCS at 10 x the default speed
+@pytest.mark.slow  # 73 s beside another test file (the fit test meets a failing check in real runs too); benchmarks/validation.py runs it
 def test_ucs_at_ten_times_the_default_speed_fails_the_quasi_static_check(tmp_path, capsys):
     """The shipped UCS scene at 1 m/s (default 0.1): `bpmjax ucs` exits with code 4 and says why; the
     outputs are written with the status 'not quasi-static'."""

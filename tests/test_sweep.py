@@ -57,7 +57,7 @@ def batched(sweeper):
 
 
 def test_member_equals_the_ucs_command_of_the_same_parameters(setup, batched, tmp_path):
-    """Two roads to one number: each sweep member against ``bpmjax ucs`` run with the member's
+    """Two roads to one number: sweep members against ``bpmjax ucs`` run with the member's
     parameters written into its config file (float64: equal to round-off, breaking beams included)."""
     from bpmjax.cli import main
     from bpmjax.packing.specimen import write_specimen
@@ -67,7 +67,9 @@ def test_member_equals_the_ucs_command_of_the_same_parameters(setup, batched, tm
     dt = float(base.params.dt)
     assert np.all(batched.status == 0), batched.messages
     assert np.nanmax(batched.curves["broken_beams"]) > 0  # the members do break beams: not only the elastic part
-    for i in range(4):
+    # two of the four members against the command (each a whole CLI run): the one that breaks most beams
+    # and the one with the smallest time step (it ends first: NaN past its end below)
+    for i in (0, 3):
         factor, threshold = float(MEMBERS["time_step_factor"][i]), float(MEMBERS["strain_threshold"][i])
         cfg = tmp_path / f"member{i}.toml"
         # the member's time step, its threshold, and the strain its fixed-length run covers
@@ -105,6 +107,7 @@ def test_unstable_member_is_flagged_and_isolated(sweeper, batched):
         assert res.metrics["ucs_mpa"][i] == pytest.approx(batched.metrics["ucs_mpa"][i], rel=1e-10)
 
 
+@pytest.mark.slow  # 96 s (a fresh process compiles the sharded program); benchmarks/validation.py runs it
 def test_sharded_on_four_host_devices_equals_single_device(setup, batched, tmp_path):
     """The batch laid out over a 4-device mesh (XLA host devices) gives the single-device numbers."""
     out = tmp_path / "sharded.npz"
