@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bpmjax.packing.specimen import pack
-from bpmjax.scenes.ucs import load_config
+from bpmjax.scenes.ucs import load_config, replace_config
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import FitOptions, Fitter
 from calibrate.simulator import to_physical, to_unconstrained
@@ -167,12 +167,15 @@ def test_summary_targets_of_a_shipped_rock(medium, tmp_path):
 
     rock = rock_targets("lac_du_bonnet")
     targets = SummaryTargets(young_gpa=rock.young_gpa, ucs_mpa=rock.ucs_mpa)
-    f = fitter(medium, targets, config=FIT, iterations=2, check_every=1, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    # at 0.15 m/s (the CLI default's 0.4 m/s slowed) the checks are quasi-static from the start: the fit meets
+    # its targets without the quasi-static pass (the fits marked slow, at 0.4 m/s, go through it)
+    slower = replace_config(FIT, {"platens": {"speed": 0.15}})
+    f = fitter(medium, targets, config=slower, iterations=2, check_every=1, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     summary, params, final = f.run(str(tmp_path), progress=False)
     for key in ("young_gpa", "ucs_mpa"):
         assert abs(summary["metrics"][key]["relative_error"]) <= 0.03, (key, summary["metrics"][key])
     assert summary["converged"] and summary["status"].startswith("converged")
-    # the answer is the best of the hard checks, and a quasi-static run (the config's 0.4 m/s is not)
+    # the answer is the best of the hard checks, and a quasi-static run
     best = min(summary["checks"], key=lambda c: c["score"])
     assert summary["best_check"] == best["source"] and final.summary["quasi_static"]
     assert summary["metrics"]["ucs_mpa"]["achieved"] == final.summary["ucs_mpa"] == best["achieved"]["ucs_mpa"]

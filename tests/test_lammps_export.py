@@ -132,6 +132,7 @@ def test_single_bond_lammps_matches_bpmjax(tmp_path):
         assert case["max_rel_diff"] < 1e-5, (name, case)
 
 
+@pytest.mark.slow  # 43 s (a benchmark smoke run: bpmjax side only when LAMMPS is absent); benchmarks/validation.py runs it
 def test_tiny_benchmark_runs(tmp_path):
     """The --tiny smoke run, cut to one precision and given dt; LAMMPS part only if installed."""
     import bench_lammps

@@ -92,6 +92,7 @@ def test_member_equals_the_ucs_command_of_the_same_parameters(setup, batched, tm
     assert np.isnan(batched.curves["axial_stress_MPa"][3][-1]) and np.isfinite(batched.curves["axial_stress_MPa"][0][-1])
 
 
+@pytest.mark.slow  # 49 s (a second 4-member sweep); benchmarks/validation.py runs it
 def test_unstable_member_is_flagged_and_isolated(sweeper, batched):
     """A time step 4x the chosen one (about 2x the critical step) blows up that member only."""
     bad = {k: v.copy() for k, v in MEMBERS.items()}

@@ -69,6 +69,7 @@ def test_small_specimen_goes_through_peak_to_softening(specimen, base):
     assert e_affine / 10 < s["young_gpa"] < 10 * e_affine, (s["young_gpa"], e_affine)
 
 
+@pytest.mark.slow  # 30 s; similarity is also checked in the default run (tests/test_calibrate.py, to 1e-9); benchmarks/validation.py runs it
 def test_modulus_and_strength_scale_with_beam_modulus(specimen, base):
     # Doubling every stiffness with the loading speed and the viscous damping scaled by sqrt(2)
     # is an exact similarity of the equations of motion (time runs sqrt(2) faster), so the test
