@@ -25,6 +25,9 @@ TINY = {
 # the "UCS test" is no longer one: measured Poisson's ratio -0.37..-0.08 and E jumping by 20 %
 # between threshold scalings
 FIT = load_config(DEFAULT_CONFIG)
+# the same at 0.15 m/s: quasi-static on the 242-sphere specimen from the first check (the CLI's 0.4 m/s is
+# not: its fits go through the quasi-static pass, which the fast stand-in tests below cover)
+SLOWER = replace_config(FIT, {"platens": {"speed": 0.15}})
 
 
 @pytest.fixture(scope="module")
@@ -95,7 +98,7 @@ def test_bounded_transform_round_trips():
 @pytest.mark.slow  # 154 s (a whole fit with the Poisson bisection); benchmarks/validation.py runs it
 def test_unreachable_poisson_is_reported_and_the_rest_still_fitted(medium, tmp_path):
     targets = SummaryTargets(young_gpa=50.0, poisson=0.45, ucs_mpa=150.0)
-    f = fitter(medium, targets, config=FIT, iterations=2, check_every=2)
+    f = fitter(medium, targets, config=SLOWER, iterations=2, check_every=2)
     summary, params, final = f.run(str(tmp_path), progress=False)
     nu = summary["metrics"]["poisson"]
     assert nu["status"].startswith("unreachable")
@@ -114,11 +117,11 @@ def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0)
     # scale_runs=0: the gradient stage from the first iteration (the one that has iterations to resume)
     kw = dict(check_every=10, fit=("strain_threshold", "angle_threshold"), scale_runs=0)
-    straight = fitter(medium, targets, config=FIT, iterations=2, **kw)
+    straight = fitter(medium, targets, config=SLOWER, iterations=2, **kw)
     s_summary, s_params, _ = straight.run(str(tmp_path / "a"), progress=False)
-    first = fitter(medium, targets, config=FIT, iterations=1, **kw)
+    first = fitter(medium, targets, config=SLOWER, iterations=1, **kw)
     first.run(str(tmp_path / "b"), progress=False)  # "stopped" after iteration 1
-    resumed = fitter(medium, targets, config=FIT, iterations=2, **kw)
+    resumed = fitter(medium, targets, config=SLOWER, iterations=2, **kw)
     r_summary, r_params, _ = resumed.run(str(tmp_path / "b"), resume=True, progress=False)
     rows = (tmp_path / "b" / "history.csv").read_text().strip().splitlines()
     assert [int(r.split(",")[0]) for r in rows[1:]] == [1, 2]  # no iteration lost or repeated
@@ -134,7 +137,7 @@ def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     thresholds off by 1.5: E within 2 %, UCS within 3 % and the curve misfit small (hard re-run)."""
     from calibrate.targets import LabCurve
 
-    base = fitter(medium, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), config=FIT)
+    base = fitter(medium, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), config=SLOWER)
     truth = dict(base.values)
     lab = base.hard_run(truth).curve
     curve = LabCurve(axial_strain=np.asarray(lab["axial_strain"]), axial_stress_mpa=np.asarray(lab["axial_stress_MPa"]))
@@ -142,7 +145,7 @@ def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
 
     m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
     targets = SummaryTargets(young_gpa=m["young_tangent"] / 1e3, ucs_mpa=m["ucs"], tolerance={"young_gpa": 0.02, "ucs_mpa": 0.03})
-    f = fitter(medium, targets, config=FIT, curve=curve, iterations=2, check_every=1,
+    f = fitter(medium, targets, config=SLOWER, curve=curve, iterations=2, check_every=1,
                fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     f.values.update(youngs_modulus=2.0 * truth["youngs_modulus"], strain_threshold=1.5 * truth["strain_threshold"],
                     angle_threshold=1.5 * truth["angle_threshold"])
@@ -167,10 +170,7 @@ def test_summary_targets_of_a_shipped_rock(medium, tmp_path):
 
     rock = rock_targets("lac_du_bonnet")
     targets = SummaryTargets(young_gpa=rock.young_gpa, ucs_mpa=rock.ucs_mpa)
-    # at 0.15 m/s (the CLI default's 0.4 m/s slowed) the checks are quasi-static from the start: the fit meets
-    # its targets without the quasi-static pass (the fits marked slow, at 0.4 m/s, go through it)
-    slower = replace_config(FIT, {"platens": {"speed": 0.15}})
-    f = fitter(medium, targets, config=slower, iterations=2, check_every=1, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    f = fitter(medium, targets, config=SLOWER, iterations=2, check_every=1, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     summary, params, final = f.run(str(tmp_path), progress=False)
     for key in ("young_gpa", "ucs_mpa"):
         assert abs(summary["metrics"][key]["relative_error"]) <= 0.03, (key, summary["metrics"][key])
@@ -262,8 +262,8 @@ def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path
     assert e["achieved"] == s["young_secant_gpa"]
     assert e["relative_error"] == pytest.approx(s["young_secant_gpa"] / 50.0 - 1.0)
     assert abs(s["young_gpa"] / s["young_secant_gpa"] - 1.0) > 1e-3  # the two moduli differ on this specimen
-    runs = summary["scale_runs"]
-    assert runs and runs[-1]["young_secant_gpa"] == pytest.approx(s["young_secant_gpa"], rel=1e-6)
+    best = min(summary["checks"], key=lambda c: c["score"])  # the returned check
+    assert summary["best_check"] == best["source"] and best["achieved"]["young_gpa"] == pytest.approx(s["young_secant_gpa"], rel=1e-6)
     # the scaling steered the secant modulus onto its target
     assert abs(e["relative_error"]) <= e["tolerance"], summary
 
