@@ -2,8 +2,9 @@
 
 Errors in the user's input (``InputError``: file, line or key, and what to change; a missing or
 unwritable file) end with one line and exit code 2, never a traceback; a run stopped by a
-detected fault exits with 3; anything else is a bug: the traceback, one line asking for a
-report, exit code 70.
+detected fault exits with 3; a fit whose best quasi-static check misses a reachable target
+exits with 4 (its outputs written, ``summary.json`` status says which); anything else is a
+bug: the traceback, one line asking for a report, exit code 70.
 """
 from __future__ import annotations
 
