@@ -586,10 +586,9 @@ class Fitter:
                 and not (key == "poisson" and "diameter_ratio" not in self.options.fit)]
 
     def within_tolerance(self, summary, reachable=None) -> bool:
-        """Whether a hard run's summary meets every target (E of the target's kind); ``reachable``:
-        the Poisson stage's range (default: the state's)."""
-        return all(self._within(key, self.achieved(summary, key), getattr(self.targets, key))
-                   for key in self._judged(reachable))
+        """Whether a hard run's summary meets every judged target (E of the target's kind) and is
+        quasi-static; ``reachable``: the Poisson stage's range (default: the state's)."""
+        return self.score(summary, reachable) <= 1.0  # one definition of "met": the checks' score
 
     def _within(self, key, achieved, target) -> bool:
         return abs(achieved / target - 1.0) <= _tolerance(self.targets, key)

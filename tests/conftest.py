@@ -24,6 +24,7 @@ os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "1.0"
 # Opt-in budget report: BPMJAX_TEST_COMPILE_LOG=path.jsonl appends one line per test with the seconds
 # XLA spent compiling during it (setup, call and teardown together), to see where the suite's time goes.
 import json  # noqa: E402
+import time  # noqa: E402
 
 import pytest  # noqa: E402
 
@@ -38,8 +39,6 @@ if _COMPILE_LOG:
 
     @pytest.hookimpl(hookwrapper=True)
     def pytest_runtest_protocol(item, nextitem):
-        import time
-
         _compile_seconds[0] = 0.0
         t0 = time.perf_counter()
         yield
