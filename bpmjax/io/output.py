@@ -53,7 +53,9 @@ class RunWriter:
         f["point_ids"] = np.arange(n, dtype=np.int64)
 
         def ext(name, shape, dtype=np.float64):
-            f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype, chunks=(1,) + shape if shape else (256,))
+            # chunks must have positive sizes: a scene with no beams (contacts only) has shape (0,)
+            chunk = (1,) + tuple(max(1, d) for d in shape) if shape else (256,)
+            f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype, chunks=chunk)
 
         ext("time", ())
         ext("positions", (n, 3))
