@@ -18,10 +18,14 @@ EXIT_NOT_MET = 4  # the fit ran but a reachable target is outside its tolerance 
 
 
 def _enable_x64():
-    """64-bit JAX, always (the command, not the library, sets it; float32 configs stay float32)."""
+    """64-bit JAX, always (the command, not the library, sets it; float32 configs stay float32), and the
+    persistent compilation cache (``bpmjax.host.cache``: a resumed or repeated fit reads its programs back)."""
     import jax
 
+    from bpmjax.host import cache
+
     jax.config.update("jax_enable_x64", True)
+    cache.enable()
 
 
 def _cmd_fit(args) -> int:
@@ -55,7 +59,7 @@ def _cmd_fit(args) -> int:
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
           + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
-    summary, params, _ = fitter.run(args.out, resume=args.resume, progress=not args.quiet)
+    summary, params, _ = fitter.run(args.out, resume=args.resume, progress=not args.quiet, overwrite=args.overwrite)
     print(f"{'metric':<12} {'target':>10} {'achieved':>10} {'error %':>8}  (hard-breakage re-run)")
     for k, m in summary["metrics"].items():
         if m["target"] is None:
@@ -128,7 +132,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "diameter_ratio, weibull_modulus)")
     f.add_argument("--iterations", type=int, default=12, help="gradient iterations at most (default 12)")
     f.add_argument("--out", required=True, help="output directory")
-    f.add_argument("--resume", action="store_true", help="continue an interrupted fit from DIR/fit_state.npz")
+    f.add_argument("--resume", action="store_true",
+                   help="continue an interrupted fit in DIR (fit_state.npz, fit_runs.json) with the same inputs: "
+                   "its finished simulations are read back, not rerun, so it ends where an uninterrupted fit would")
+    f.add_argument("--overwrite", action="store_true", help="replace a fit already in DIR (without it, such a DIR is refused)")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.set_defaults(func=_cmd_fit)
     w = sub.add_parser(

@@ -47,6 +47,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -146,6 +147,15 @@ YOUNG_KEYS = {"tangent": ("young", "young_gpa"), "secant": ("young_secant", "you
 #: the fit's stages in order; ``FitState.stage`` is the last one done
 STAGES = ("start", "poisson", "scales", "gradient", "done")
 STATE_FILE = "fit_state.npz"
+# every simulation of a fit, kept as it ends (its figures and curve), so that a resumed fit replays the
+# stage it was interrupted in from these records instead of running them again: the same steps, the
+# same result as an uninterrupted fit (the runs repeat bit for bit, so their keys match)
+RUNS_FILE = "fit_runs.json"
+# the fit's inputs (targets, lab curve, config, specimen, fitted names): a resume with other inputs is refused
+INPUTS_FILE = "fit_inputs.json"
+# what a fit writes in its output folder (a new fit refuses a folder holding one without overwrite)
+OUTPUT_FILES = (STATE_FILE, RUNS_FILE, INPUTS_FILE, "params.json", "summary.json", "history.csv", "fit.png",
+                "calibrated.toml", "specimen.h5")
 
 
 class FitState(NamedTuple):
@@ -238,6 +248,43 @@ def load_state(path: str, opt_template=None) -> FitState:
                     u=u if meta["has_u"] else None, opt_state=opt_state)
 
 
+def _run_key(kind: str, values: dict, *extra: float) -> str:
+    """The record key of a simulation: its kind, the physical values and the extra numbers (speed factor, ...),
+    exactly (floats by repr: a replayed fit computes the same values bit for bit)."""
+    return json.dumps([kind, sorted((k, float(v)) for k, v in values.items()), [float(e) for e in extra]])
+
+
+class _Recalled:
+    """A hard run read back from the fit's records: ``summary`` and ``curve`` as the run gave them;
+    ``setup`` (the UCS set-up of its values) built when asked for."""
+
+    def __init__(self, fitter, values: dict, speed_factor: float, entry: dict):
+        self._fitter, self._values, self._speed_factor = fitter, dict(values), speed_factor
+        self.summary = entry["summary"]
+        self.curve = None if entry["curve"] is None else {k: np.asarray(v, np.float64) for k, v in entry["curve"].items()}
+
+    @property
+    def setup(self):
+        return self._fitter.ucs_setup(self._values, "hard", self._speed_factor)
+
+
+# what a resume compares with the inputs the fit started with, and how the message names each
+_INPUT_NAMES = {"targets": "the targets (--rock / --targets)", "curve": "the lab curve (--curve)",
+                "config": "the UCS config (--config)", "specimen": "the specimen (--specimen)",
+                "fit": "the fitted parameters (--fit)", "options": "the fit's options",
+                "start": "the starting parameter values"}
+
+
+def _digest(*arrays) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        if a is not None:
+            a = np.ascontiguousarray(a)
+            h.update(str((a.dtype.str, a.shape)).encode())
+            h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
 class Fitter:
     """Holds the problem, the targets and the options; ``run`` does the three stages.
 
@@ -269,6 +316,8 @@ class Fitter:
                                                                       "weibull_modulus")})
         self._setups = {}  # (breakage, diameter ratio) -> base UCSSetup
         self._results = {}  # check source -> its hard run's UCSResult (this process's checks)
+        self._runs = {}  # run key -> record of a finished simulation (RUNS_FILE; a resume replays them)
+        self._runs_path = None  # where ``run`` keeps them
 
     @property
     def values(self) -> dict:
@@ -302,9 +351,31 @@ class Fitter:
         return base.with_params(candidate_params(base, cand))
 
     def hard_run(self, values: dict, speed_factor: float = 1.0):
-        """The truth: a hard-breakage UCS run to softening (bpmjax.scenes.ucs.run_ucs); returns its result.
-        (Not counted in any state: the stages count theirs, ``_hard``.)"""
+        """The truth: a hard-breakage UCS run to softening (``simulate_hard``); returns its result.  A run
+        recorded already (this fit's ``RUNS_FILE``: a resumed fit replaying its interrupted stage) is read
+        back instead.  (Not counted in any state: the stages count theirs, ``_hard``.)"""
+        key = _run_key("hard", values, speed_factor)
+        entry = self._runs.get(key)
+        if entry is not None:
+            return _Recalled(self, values, speed_factor, entry)
+        res = self.simulate_hard(values, speed_factor)
+        curve = getattr(res, "curve", None)
+        self._record(key, {"summary": res.summary,
+                           "curve": None if curve is None else {k: np.asarray(v).tolist() for k, v in curve.items()}})
+        return res
+
+    def simulate_hard(self, values: dict, speed_factor: float = 1.0):
+        """A hard-breakage UCS run to softening at ``values`` (bpmjax.scenes.ucs.run_ucs)."""
         return run_ucs(self.ucs_setup(values, "hard", speed_factor), quasi_static="ignore")
+
+    def _record(self, key: str, entry: dict):
+        """Keep a finished simulation's record (and write the records out, atomically, when ``run`` keeps them)."""
+        self._runs[key] = entry
+        if self._runs_path is not None:
+            tmp = self._runs_path + ".tmp"
+            with open(tmp, "w") as fh:
+                json.dump(self._runs, fh, default=float)  # NaN kept as NaN: this file is read back only by the fit
+            os.replace(tmp, self._runs_path)
 
     def _hard(self, state: FitState, values: dict, source: str, quasi_static: bool = True):
         """A hard check at ``values``, counted in ``state``: (next state, result).
@@ -398,14 +469,19 @@ class Fitter:
 
         def nu_at(beta):
             v = dict(state.values, diameter_ratio=beta)
-            prob = self._problem(v, "off", strain_end=0.5 * self.peak_target)
-            out = jax.jit(prob.curve)({"youngs_modulus": jnp.asarray(v["youngs_modulus"])})
             cost["simulations"] += 1
             cost["forward_equivalents"] += 0.5 / self.options.past_peak
+            key = _run_key("elastic", v, self.peak_target)
+            if key in self._runs:  # a resumed fit replaying this stage
+                return tuple(self._runs[key]["poisson_and_modulus"])
+            prob = self._problem(v, "off", strain_end=0.5 * self.peak_target)
+            out = jax.jit(prob.curve)({"youngs_modulus": jnp.asarray(v["youngs_modulus"])})
             eps = prob.strain_grid()
             stress, lat = np.asarray(out["axial_stress_MPa"]), np.asarray(out["lateral_strain"])
             sel = eps > 0.2 * eps[-1]
-            return float(-np.polyfit(eps[sel], lat[sel], 1)[0]), float(np.polyfit(eps[sel], stress[sel], 1)[0])
+            found = float(-np.polyfit(eps[sel], lat[sel], 1)[0]), float(np.polyfit(eps[sel], stress[sel], 1)[0])
+            self._record(key, {"poisson_and_modulus": list(found)})
+            return found
 
         nu_lo, _ = nu_at(lo)
         nu_hi, _ = nu_at(hi)
@@ -737,9 +813,12 @@ class Fitter:
             res = self._results.get(best["source"])
             if res is not None and best["verified"]:
                 return state, res
-            if best["verified"]:  # checked in an earlier process: the same run again
+            if best["verified"]:  # checked in an earlier process: its record read back, or the same run again
+                recorded = _run_key("hard", best["values"], best["speed_factor"]) in self._runs
                 res = self.hard_run(best["values"], best["speed_factor"])
                 self._results[best["source"]] = res
+                if recorded:
+                    return state, res
                 return state._replace(simulations=state.simulations + 1,
                                       forward_equivalents=state.forward_equivalents + 1.0), res
             rest = [c for c in state.checks if c is not best]
@@ -761,23 +840,74 @@ class Fitter:
                               forward_equivalents=state.forward_equivalents + 1.0), out
 
     # ------------------------------------------------------------ the whole fit
-    def run(self, out_dir: str, resume: bool = False, progress: bool = True):
-        """The three stages from ``values`` (or, with ``resume``, from ``out_dir/fit_state.npz``, at
-        the stage and iteration saved), the final hard re-run and the report: (summary, params, final)."""
+    def inputs(self) -> dict:
+        """What the fit's result depends on, as JSON-able values (digests for arrays): a resume must match."""
+        c, sp = self.curve, self.specimen
+        options = {k: v for k, v in dataclasses.asdict(self.options).items() if k not in ("iterations", "fit")}
+        return {"targets": self.targets.to_toml(),
+                "curve": None if c is None else _digest(c.axial_strain, c.axial_stress_mpa, c.lateral_strain),
+                "config": config_toml(self.base_config),
+                "specimen": None if sp is None else _digest(sp.positions, sp.radii, sp.beam_pairs),
+                "fit": list(self.options.fit), "options": json.loads(json.dumps(options, default=list)),
+                "start": {k: float(v) for k, v in initial_state(self.values).values.items()}}
+
+    def _open(self, out_dir: str, resume: bool, overwrite: bool):
+        """Check the output folder for a new fit or a resume (``InputError`` naming what to change);
+        start the record of runs."""
         os.makedirs(out_dir, exist_ok=True)
+        inputs_path, runs_path = os.path.join(out_dir, INPUTS_FILE), os.path.join(out_dir, RUNS_FILE)
+        state_path = os.path.join(out_dir, STATE_FILE)
+        inputs = self.inputs()
+        if resume:
+            if not os.path.exists(state_path):
+                raise InputError(f"{state_path}: nothing to resume (no fit was started in {out_dir}); "
+                                 f"run without --resume")
+            if os.path.exists(inputs_path):
+                with open(inputs_path) as fh:
+                    saved = json.load(fh)
+                differ = [_INPUT_NAMES[k] for k in _INPUT_NAMES if saved.get(k) != inputs[k]]
+                if differ:
+                    raise InputError(f"{out_dir}: the fit there was started with other inputs: {'; '.join(differ)} "
+                                     f"differ; resume it with the same ones, or start a new fit (another --out, "
+                                     f"or --overwrite)")
+            if os.path.exists(runs_path):
+                with open(runs_path) as fh:
+                    self._runs = json.load(fh)
+        else:
+            present = [name for name in OUTPUT_FILES if os.path.exists(os.path.join(out_dir, name))]
+            if present and not overwrite:
+                raise InputError(f"{out_dir}: holds a fit already ({', '.join(present)}); pass --resume to continue "
+                                 f"it, --overwrite to replace it, or choose another --out")
+            for name in present:
+                os.remove(os.path.join(out_dir, name))
+            self._runs = {}
+            tmp = inputs_path + ".tmp"
+            with open(tmp, "w") as fh:
+                json.dump(inputs, fh, indent=1)
+            os.replace(tmp, inputs_path)
+        self._runs_path = runs_path
+
+    def run(self, out_dir: str, resume: bool = False, progress: bool = True, overwrite: bool = False):
+        """The three stages from ``values`` (or, with ``resume``, from ``out_dir/fit_state.npz``, at
+        the stage and iteration saved, replaying the simulations recorded since), the final hard re-run
+        and the report: (summary, params, final).  A folder holding a fit is refused without
+        ``resume`` or ``overwrite``; a resume with other inputs is refused, naming which."""
+        self._open(out_dir, resume, overwrite)
         state_path = os.path.join(out_dir, STATE_FILE)
         t_start = time.perf_counter()
         if resume:
-            if not os.path.exists(state_path):
-                raise FileNotFoundError(f"{state_path}: nothing to resume (run without --resume first)")
             state = self.read_state(state_path)
-            self.log(f"resuming at iteration {state.iteration} from {state_path}")
+            self.log(f"resuming at stage {state.stage!r}, iteration {state.iteration}, from {state_path} "
+                     f"({len(self._runs)} simulations recorded)")
         else:
             state = initial_state(self.values)
 
         def save(s):
             self.state = s
             save_state(state_path, s)
+
+        if not resume:
+            save(state)  # resumable from the first simulation on (the records replay what follows)
 
         if state.stage == "start":
             state = self.fit_poisson(state)

@@ -270,20 +270,42 @@ def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path
 
 class _StandIn:
     """A hard run's result in closed form (no simulation): E = c E_b, UCS = c E_b k (k the threshold scale),
-    plus a dynamic offset: the platen-stress error is 0.2 x the speed factor (quasi-static below 0.25)."""
+    plus a dynamic offset: the platen-stress error is 0.2 x the speed factor (quasi-static below 0.25).
+    Its curve is a parabola through the peak; its set-up (for the report) is the fitter's, built when asked."""
 
-    def __init__(self, values, speed_factor, e0, t0):
+    def __init__(self, fitter, values, speed_factor, e0, t0):
         k = values["strain_threshold"] / t0
         young = 40.0 * values["youngs_modulus"] / e0
         qs = 0.2 * speed_factor
-        self.summary = {"young_gpa": young, "young_secant_gpa": 0.9 * young, "ucs_mpa": 100.0 * young / 40.0 * k ** 0.9,
-                        "poisson": 0.15, "peak_strain": 3e-3 * k, "quasi_static_error": qs, "quasi_static": qs <= 0.05}
+        ucs, peak = 100.0 * young / 40.0 * k ** 0.9, 3e-3 * k
+        self.summary = {"young_gpa": young, "young_secant_gpa": 0.9 * young, "ucs_mpa": ucs,
+                        "poisson": 0.15, "peak_strain": peak, "quasi_static_error": qs, "quasi_static": qs <= 0.05,
+                        "n_particles": 84, "n_beams": 200, "steps": 1000}
+        eps = np.linspace(0.0, 1.5 * peak, 31)
+        self.curve = {"axial_strain": eps, "axial_stress_MPa": ucs * (1.0 - (eps / peak - 1.0) ** 2)}
+        self._fitter, self._values, self._speed_factor = fitter, values, speed_factor
+
+    @property
+    def setup(self):
+        return self._fitter.ucs_setup(self._values, "hard", self._speed_factor)
 
 
-def _stand_in_fitter(specimen, targets, runs):
+def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None):
+    """A fitter whose hard runs are ``_StandIn`` (counted in ``f.calls``; the call after ``interrupt_after``
+    raises KeyboardInterrupt, as Ctrl-C would); ``setups``: another stand-in fitter's built set-ups."""
     f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     e0, t0 = f.values["youngs_modulus"], f.values["strain_threshold"]
-    f.hard_run = lambda values, speed_factor=1.0: _StandIn(values, speed_factor, e0, t0)
+    f.calls = 0
+    if setups is not None:
+        f._setups = setups
+
+    def simulate_hard(values, speed_factor=1.0):
+        if f.calls == interrupt_after:
+            raise KeyboardInterrupt
+        f.calls += 1
+        return _StandIn(f, values, speed_factor, e0, t0)
+
+    f.simulate_hard = simulate_hard
     return f
 
 
@@ -325,3 +347,35 @@ def test_a_fit_that_misses_says_so(specimen):
     best = best_check(state.checks)
     assert not state.converged and not best["within"]
     assert best["score"] == pytest.approx(abs(40.0 / 80.0 - 1.0) / 0.03)  # E: -50 % at a 3 % tolerance
+
+
+def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
+    """Ctrl-C in the scaling stage, then --resume: the recorded runs are read back, the rest run, and every
+    output equals the uninterrupted fit's; a resume with other targets and a silent overwrite are refused."""
+    from bpmjax.core.errors import InputError
+    from calibrate.fit import RUNS_FILE
+
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0)
+    straight = _stand_in_fitter(specimen, targets, runs=4)
+    s_summary, s_params, _ = straight.run(str(tmp_path / "a"), progress=False)
+    assert straight.calls >= 3  # fast pass and quasi-static pass: something left to run after 2
+    cut = _stand_in_fitter(specimen, targets, runs=4, interrupt_after=2, setups=straight._setups)
+    with pytest.raises(KeyboardInterrupt):
+        cut.run(str(tmp_path / "b"), progress=False)
+    assert len(json.loads((tmp_path / "b" / RUNS_FILE).read_text())) == 2  # both finished runs kept
+    resumed = _stand_in_fitter(specimen, targets, runs=4, setups=straight._setups)
+    r_summary, r_params, _ = resumed.run(str(tmp_path / "b"), resume=True, progress=False)
+    assert resumed.calls == straight.calls - 2  # nothing run twice, nothing lost
+    s_summary.pop("wall_seconds"), r_summary.pop("wall_seconds")
+    assert r_summary == s_summary and r_params == s_params
+    for name in ("calibrated.toml", "history.csv", "params.json"):
+        assert (tmp_path / "b" / name).read_text() == (tmp_path / "a" / name).read_text(), name
+    other = _stand_in_fitter(specimen, SummaryTargets(young_gpa=60.0, ucs_mpa=150.0), runs=4, setups=straight._setups)
+    with pytest.raises(InputError, match="the targets"):
+        other.run(str(tmp_path / "b"), resume=True, progress=False)
+    with pytest.raises(InputError, match="--overwrite"):
+        other.run(str(tmp_path / "b"), progress=False)
+    with pytest.raises(InputError, match="nothing to resume"):
+        other.run(str(tmp_path / "c"), resume=True, progress=False)
+    other.run(str(tmp_path / "b"), progress=False, overwrite=True)
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["metrics"]["young_gpa"]["target"] == 60.0
