@@ -636,30 +636,66 @@ def write_outputs(result: UCSResult, out_dir: str):
 
 
 def plot_curve(result: UCSResult, path: str):
+    """curve.png: the stress against the axial, lateral and volumetric strains (lateral negative: the
+    specimen bulges), the strains against each other (Poisson's ratio is the slope), the broken beams.
+    Strains in %; curve.csv and summary.json give them as fractions."""
     import matplotlib  # noqa: PLC0415 (optional extra)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
 
     c, s = result.curve, result.summary
-    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-    eps = c["axial_strain"] * 100
-    ax[0].plot(eps, c["axial_stress_MPa"], label="axial (mean of platens)")
-    ax[0].plot(eps, c["stress_top_MPa"], lw=0.6, alpha=0.6, label="top platen")
-    ax[0].plot(eps, c["stress_bottom_MPa"], lw=0.6, alpha=0.6, label="bottom platen")
-    ax[0].plot(-c["lateral_strain"] * 100, c["axial_stress_MPa"], "--", label="lateral strain (-)")
-    ax[0].axhline(s["ucs_mpa"], color="k", lw=0.5)
-    ax[0].annotate(f"UCS {s['ucs_mpa']:.1f} MPa", (s["peak_strain"] * 100, s["ucs_mpa"]), textcoords="offset points", xytext=(5, 5))
+    eps, lat, sig = c["axial_strain"] * 100, c["lateral_strain"] * 100, c["axial_stress_MPa"]
+    vol = eps + 2.0 * lat  # volumetric strain, compaction positive (small strains)
+    k = int(np.argmax(sig)) if len(sig) else 0
+    pre, post = slice(0, k + 1), slice(k, None)  # after the peak the specimen fragments: drawn thin
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
+    a = ax[0]
+    a.plot(eps, sig, color="C0", label="axial strain (mean of the platens' stresses)")
+    a.plot(eps, c["stress_top_MPa"], lw=0.5, alpha=0.6, color="C4", label="top / bottom platen")
+    a.plot(eps, c["stress_bottom_MPa"], lw=0.5, alpha=0.6, color="C4")
+    a.plot(lat[pre], sig[pre], color="C3", label="lateral strain (negative: bulging)")
+    a.plot(lat[post], sig[post], color="C3", lw=0.6, alpha=0.6)
+    a.plot(vol[pre], sig[pre], color="C2", label="volumetric strain (compaction positive)")
+    a.plot(vol[post], sig[post], color="C2", lw=0.6, alpha=0.6)
+    a.axvline(0.0, color="0.6", lw=0.5)
     if np.isfinite(s["young_gpa"]):
         e = np.linspace(0, s["peak_strain"], 20)
-        ax[0].plot(e * 100, s["young_gpa"] * 1e3 * e, ":", color="gray", label=f"E = {s['young_gpa']:.2f} GPa (tangent at 50 %)")
-    ax[0].set_xlabel("strain (%)")
-    ax[0].set_ylabel("axial stress (MPa)")
-    ax[0].legend(fontsize=8)
-    ax[1].plot(eps, c["broken_beams"])
-    ax[1].set_xlabel("axial strain (%)")
-    ax[1].set_ylabel("broken beams")
-    fig.suptitle(f"UCS test: {s['n_particles']} particles, {s['n_beams']} beams, quasi-static error {s['quasi_static_error'] * 100:.1f} %")
+        a.plot(e * 100, s["young_gpa"] * 1e3 * e, ":", color="gray", label=f"E = {s['young_gpa']:.2f} GPa (tangent at 50 % of UCS)")
+    a.plot([s["peak_strain"] * 100], [s["ucs_mpa"]], "o", color="k", ms=4)
+    a.annotate(f"UCS {s['ucs_mpa']:.1f} MPa", (s["peak_strain"] * 100, s["ucs_mpa"]), textcoords="offset points",
+               xytext=(-6, 6), ha="right")
+    if np.isfinite(s.get("crack_initiation_mpa", np.nan)):
+        a.axhline(s["crack_initiation_mpa"], color="0.5", lw=0.6, ls="--",
+                  label=f"crack initiation {s['crack_initiation_mpa']:.1f} MPa")
+    a.set_ylim(0.0, 1.15 * max(s["ucs_mpa"], float(np.nanmax(sig, initial=0.0))))
+    a.set_xlabel("strain (%)")
+    a.set_ylabel("axial stress (MPa)")
+    a.legend(fontsize=7, loc="lower right")
+    a.set_title("stress against strains", fontsize=9)
+    a = ax[1]
+    a.plot(eps[pre], -lat[pre], color="C3", label="lateral strain (sign changed)")
+    a.plot(eps[pre], vol[pre], color="C2", label="volumetric strain")
+    a.plot(eps[post], -lat[post], color="C3", lw=0.6, alpha=0.6, label="after the peak")
+    a.plot(eps[post], vol[post], color="C2", lw=0.6, alpha=0.6)
+    if np.isfinite(s["poisson"]):
+        e = np.linspace(0, s["peak_strain"], 20) * 100
+        a.plot(e, s["poisson"] * e, ":", color="gray", label=f"Poisson's ratio {s['poisson']:.3f} (slope)")
+    a.axvline(s["peak_strain"] * 100, color="k", lw=0.5, ls="--", label="peak stress")
+    a.set_xlabel("axial strain (%)")
+    a.set_ylabel("strain (%)")
+    a.legend(fontsize=7)
+    a.set_title("lateral and volumetric strain", fontsize=9)
+    a = ax[2]
+    a.plot(eps, c["broken_beams"], color="C1")
+    a.axvline(s["peak_strain"] * 100, color="k", lw=0.5, ls="--", label="peak stress")
+    a.set_xlabel("axial strain (%)")
+    a.set_ylabel(f"broken beams (of {s['n_beams']})")
+    a.legend(fontsize=7)
+    a.set_title("damage", fontsize=9)
+    fig.suptitle(f"UCS test: {s['n_particles']} particles, {s['n_beams']} beams, quasi-static error "
+                 f"{s['quasi_static_error'] * 100:.1f} %, status: {s.get('status', 'complete').split(':')[0]}   "
+                 f"(strains in %; curve.csv and summary.json give fractions)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -677,14 +713,17 @@ def plot_cracks(result: UCSResult, path: str):
     d = np.asarray(result.final_state.damage) >= 0.5
     i, j = np.asarray(topo.beam_i)[d], np.asarray(topo.beam_j)[d]
     mid = 0.5 * (x[i] + x[j]) * 1e3
-    fig, ax = plt.subplots(1, 2, figsize=(7, 6))
+    fig, ax = plt.subplots(1, 2, figsize=(7.5, 6.4))
     for k, (a, name) in enumerate([(0, "x"), (1, "y")]):
-        ax[k].scatter(x[:, a] * 1e3, x[:, 2] * 1e3, s=1, c="0.85")
-        ax[k].scatter(mid[:, a], mid[:, 2], s=3, c="crimson")
+        ax[k].scatter(x[:, a] * 1e3, x[:, 2] * 1e3, s=1, c="0.8", label="particle centres (final)")
+        ax[k].scatter(mid[:, a], mid[:, 2], s=4, c="crimson", label="broken beam (its midpoint)")
         ax[k].set_aspect("equal")
         ax[k].set_xlabel(f"{name} (mm)")
-        ax[k].set_ylabel("z (mm)")
-    fig.suptitle(f"broken beams ({int(d.sum())} of {len(d)}) at the end of the test")
-    fig.tight_layout()
+        ax[k].set_ylabel("z (mm), along the axis")
+        ax[k].set_title(f"side view: {name}-z", fontsize=9)
+    handles, labels = ax[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, markerscale=3)
+    fig.suptitle(f"broken beams ({int(d.sum())} of {len(d)}) at the end of the test, seen through the specimen")
+    fig.tight_layout(rect=(0, 0.06, 1, 1))  # room for the legend below
     fig.savefig(path, dpi=110)
     plt.close(fig)
