@@ -61,6 +61,7 @@ import optax
 from tqdm import tqdm
 
 from bpmjax.core.errors import InputError
+from bpmjax.io.jsonfile import write_json
 from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
 from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
@@ -993,8 +994,7 @@ class Fitter:
             fh.write("# written by bpmjax-calibrate fit; rerun with: bpmjax ucs --config calibrated.toml --out DIR\n")
             fh.write(config_toml(cfg))
         for name, obj in (("params.json", params), ("summary.json", summary)):
-            with open(os.path.join(out_dir, name), "w") as fh:
-                json.dump(obj, fh, indent=2, default=float)
+            write_json(os.path.join(out_dir, name), obj)  # strict JSON: a figure that is not defined is null
         # written even with no gradient iteration (the scaling stage met every target): header only
         keys = list(dict.fromkeys(k for row in history for k in row)) or list(HISTORY_COLUMNS)
         with open(os.path.join(out_dir, "history.csv"), "w", newline="") as fh:

@@ -370,6 +370,11 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
     assert r_summary == s_summary and r_params == s_params
     for name in ("calibrated.toml", "history.csv", "params.json"):
         assert (tmp_path / "b" / name).read_text() == (tmp_path / "a" / name).read_text(), name
+
+    def strict(token):  # NaN / Infinity are not JSON
+        raise AssertionError(f"summary.json holds {token}")
+
+    json.loads((tmp_path / "b" / "summary.json").read_text(), parse_constant=strict)
     other = _stand_in_fitter(specimen, SummaryTargets(young_gpa=60.0, ucs_mpa=150.0), runs=4, setups=straight._setups)
     with pytest.raises(InputError, match="the targets"):
         other.run(str(tmp_path / "b"), resume=True, progress=False)
