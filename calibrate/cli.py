@@ -107,6 +107,29 @@ def _cmd_sweep(args) -> int:
     return 0
 
 
+FITTABLE = ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
+
+
+def _fit_names(text: str) -> str:
+    """--fit: comma-separated names from FITTABLE (an unknown name is refused, not ignored)."""
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in FITTABLE]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(f"{', '.join(unknown) or 'nothing'} is not a parameter to fit; "
+                                         f"choose from {', '.join(FITTABLE)}")
+    return ",".join(names)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bpmjax-calibrate", description="Calibrate bpmjax beam parameters to lab UCS data by gradients.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -127,10 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
-    f.add_argument("--fit", default="youngs_modulus,strain_threshold,angle_threshold,diameter_ratio",
+    f.add_argument("--fit", type=_fit_names, default="youngs_modulus,strain_threshold,angle_threshold,diameter_ratio",
                    help="comma-separated parameters to fit (youngs_modulus, strain_threshold, angle_threshold, "
                    "diameter_ratio, weibull_modulus)")
-    f.add_argument("--iterations", type=int, default=12, help="gradient iterations at most (default 12)")
+    f.add_argument("--iterations", type=_positive_int, default=12, help="gradient iterations at most (default 12)")
     f.add_argument("--out", required=True, help="output directory")
     f.add_argument("--resume", action="store_true",
                    help="continue an interrupted fit in DIR (fit_state.npz, fit_runs.json) with the same inputs: "
@@ -182,22 +205,41 @@ def main(argv=None) -> int:
         user_error_text,
     )
 
+    from bpmjax.host.watchdog import Watchdog
+
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
-    try:
-        _enable_x64()
-        return int(args.func(args) or 0)
-    except (InputError, *USER_OS_ERRORS) as e:  # TargetError, SceneError, SpecimenError, TimeStepError, paths
-        print(f"bpmjax-calibrate: error: {user_error_text(e)}", file=sys.stderr)
-        return EXIT_INPUT
-    except SimulationError as e:
-        print(f"bpmjax-calibrate: run stopped: {e}", file=sys.stderr)
-        return EXIT_SIMULATION
-    except KeyboardInterrupt:
-        hint = "rerun the same command" if getattr(args, "command", "") == "sweep" else "continue with --resume"
-        print(f"bpmjax-calibrate: interrupted; {hint}", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception:  # anything else is a bug in bpmjax
-        return report_internal_error("bpmjax-calibrate")
+    hint = _resume_hint(args, argv)
+    # Ctrl-C / SIGTERM end the command within seconds, even inside a long XLA computation (the watchdog)
+    with Watchdog("bpmjax-calibrate", kept=hint):
+        try:
+            _enable_x64()
+            return int(args.func(args) or 0)
+        except (InputError, *USER_OS_ERRORS) as e:  # TargetError, SceneError, SpecimenError, TimeStepError, paths
+            print(f"bpmjax-calibrate: error: {user_error_text(e)}", file=sys.stderr)
+            return EXIT_INPUT
+        except SimulationError as e:
+            print(f"bpmjax-calibrate: run stopped: {e}", file=sys.stderr)
+            return EXIT_SIMULATION
+        except KeyboardInterrupt:
+            print(f"bpmjax-calibrate: interrupted; {hint}", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Exception:  # anything else is a bug in bpmjax
+            return report_internal_error("bpmjax-calibrate")
+
+
+def _resume_hint(args, argv) -> str:
+    """What an interrupted command keeps and the command line that continues it."""
+    import shlex
+
+    line = "bpmjax-calibrate " + " ".join(shlex.quote(a) for a in argv)
+    if getattr(args, "command", "") == "fit":
+        if not args.resume:
+            line = " ".join(shlex.quote(a) for a in ["bpmjax-calibrate", *[a for a in argv if a != "--overwrite"], "--resume"])
+        return f"the finished simulations and the fit's state are kept in {args.out}; continue with: {line}"
+    if getattr(args, "command", "") == "sweep":
+        return f"the finished members are kept in {args.out}/sweep.h5; continue with the same command: {line}"
+    return ""
 
 
 if __name__ == "__main__":
