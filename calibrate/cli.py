@@ -141,8 +141,17 @@ def build_parser() -> argparse.ArgumentParser:
             "simulated UCS test matches the lab. Inputs: a curve (CSV: axial_strain or axial_strain_percent, "
             "axial_stress_MPa, optional lateral_strain), summary targets (TOML [targets]: young_gpa, poisson, "
             "ucs_mpa, peak_strain), or a shipped rock (--rock). With no inputs: Lac du Bonnet granite on the "
-            "default specimen. Outputs in DIR: params.json, summary.json (target / achieved / error of a hard "
-            "re-run), history.csv, fit.png, calibrated.toml."
+            "default specimen. Outputs in DIR: params.json, summary.json (status; target / achieved / error of the "
+            "best quasi-static hard-breakage check), history.csv, fit.png, calibrated.toml, specimen.h5, and the "
+            "fit's records for --resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes "
+            "about 12 minutes on 2 CPU cores."
+        ),
+        epilog=(
+            "Exit codes: 0 every reachable target met; 2 bad input (the message names the file, key or line); 3 a "
+            "run stopped by a stability check; 4 a reachable target missed (outputs written, summary.json says "
+            "which); 70 a bug; 130 interrupted (Ctrl-C or SIGTERM: within seconds; what finished is kept and the "
+            "message gives the command that continues with --resume). Units: E in GPa, UCS in MPa, strains as "
+            "fractions in the files (percent in the plots)."
         ),
     )
     f.add_argument("--curve", help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent)")
