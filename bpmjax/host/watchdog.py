@@ -5,8 +5,10 @@ bytecodes, so a main thread blocked in one long XLA computation (a fit's gradien
 run, a sweep's batch of members: seconds to minutes) does not see Ctrl-C until it returns; users
 measured 150 s.  The watchdog is a thread that the signal wakes at once (``signal.set_wakeup_fd``
 writes the signal number to a socket it reads); if the process has not ended ``grace`` seconds after
-the signal, it prints what is kept (the command's records are written as they finish, atomically, so
-they are sound at any instant) and ends the process with exit code 130.
+the signal (``GRACEFUL_SECONDS`` while a graceful handler such as the runner's ``StopRequest`` is
+installed: it stops at the next call and writes a checkpoint), it prints what is kept (the
+command's records are written as they finish, atomically, so they are sound at any instant) and ends
+the process with exit code 130.
 
 The command installs it (``with Watchdog("bpmjax-calibrate", kept="...")``); SIGTERM is turned into
 ``KeyboardInterrupt`` while it is installed, so ``kill`` and Ctrl-C end a command the same way.  The
@@ -23,6 +25,9 @@ import threading
 from bpmjax.core.errors import EXIT_INTERRUPTED
 
 GRACE_SECONDS = 3.0
+# while a graceful SIGINT handler of its own is installed (``bpmjax.host.runner.StopRequest``: the run stops
+# after the jitted call in progress, about a second, and writes its checkpoint), the process gets this long
+GRACEFUL_SECONDS = 60.0
 
 
 def _raise_interrupt(signum, frame):
@@ -61,7 +66,9 @@ class Watchdog:
             return
         if data[0] not in (signal.SIGINT, signal.SIGTERM):
             return self._watch()  # another signal (a child's SIGCHLD, say): keep watching
-        if self._done.wait(self.grace):
+        handler = signal.getsignal(signal.SIGINT)
+        graceful = handler not in (signal.default_int_handler, _raise_interrupt, signal.SIG_DFL)
+        if self._done.wait(GRACEFUL_SECONDS if graceful else self.grace):
             return
         kept = self.kept() if callable(self.kept) else self.kept
         print(f"\n{self.prog}: interrupted inside a long computation; ended after {self.grace:g} s"
