@@ -461,16 +461,20 @@ def empty_result(sweeper: Sweeper, values: dict, batch_size: int) -> SweepResult
 # ------------------------------------------------------------------ sweep files (the CLI)
 SWEEP_SCHEMA = {
     "design": ("str", "lhs"),
-    "members": ("int", 16),
-    "seed": ("int", 0),
+    "members": ("count", 16),
+    "seed": ("natural", 0),
     "batch_size": (None, "auto"),
     "gradients": ("bool", False),
-    "strain_end": ("number", None),
-    "n_points": ("int", 50),
+    "strain_end": ("open_fraction", None),
+    "n_points": ("count", 50),
     "config": ("str", None),
     "specimen": ("str", None),
 }
-RANGE_SCHEMA = {"low": ("number", None), "high": ("number", None), "scale": ("str", "linear"), "levels": ("int", 3)}
+RANGE_SCHEMA = {"low": ("number", None), "high": ("number", None), "scale": ("str", "linear"), "levels": ("count", 3)}
+#: the most members a sweep file may ask for (sweep.h5 keeps every member's curves and metrics)
+MAX_MEMBERS = 100_000
+#: the most points per stored curve ([sweep] n_points)
+MAX_POINTS = 10_000
 
 
 @dataclasses.dataclass
@@ -499,11 +503,12 @@ def read_sweep_file(path: str, text: str | None = None) -> SweepFile:
         raise SceneError(f'{path}: [sweep] design: expected "grid", "lhs" or "sobol", got {opts["design"]!r}')
     b = opts["batch_size"]
     if not (b == "auto" or (isinstance(b, int) and not isinstance(b, bool) and b >= 1)):
-        raise SceneError(f'{path}: [sweep] batch_size: expected "auto" or a positive integer, got {b!r}')
-    if opts["members"] < 1 or opts["n_points"] < 3:
-        raise SceneError(f"{path}: [sweep] members must be >= 1 and n_points >= 3")
-    if opts["strain_end"] is not None and not opts["strain_end"] > 0:
-        raise SceneError(f"{path}: [sweep] strain_end: expected a positive axial strain (fraction), got {opts['strain_end']!r}")
+        raise SceneError(f'{path}: [sweep] batch_size: expected "auto" or a positive integer, got {str(b)[:40]!r}')
+    if opts["members"] > MAX_MEMBERS:
+        raise SceneError(f"{path}: [sweep] members: {opts['members']} members; a sweep file may ask for at most "
+                         f"{MAX_MEMBERS} (run a larger design as several sweeps)")
+    if not 3 <= opts["n_points"] <= MAX_POINTS:
+        raise SceneError(f"{path}: [sweep] n_points: expected 3 to {MAX_POINTS} points per curve, got {opts['n_points']}")
     here = os.path.dirname(os.path.abspath(path)) if path and not path.startswith("<") else os.getcwd()
     for key in ("config", "specimen"):
         if opts[key] is not None and not os.path.isabs(opts[key]):
@@ -522,10 +527,19 @@ def read_sweep_file(path: str, text: str | None = None) -> SweepFile:
         for key in ("low", "high"):
             if r[key] is None:
                 raise SceneError(f"{path}: [{where}] {key}: required ({PARAMETERS[name]})")
+        if name == "weibull_modulus" and r["low"] <= 0:  # every swept parameter is positive
+            raise SceneError(f"{path}: [{where}] low: must be positive (a Weibull modulus), got {r['low']:g}")
+        if r["levels"] > MAX_MEMBERS:
+            raise SceneError(f"{path}: [{where}] levels: at most {MAX_MEMBERS}, got {r['levels']}")
         try:
             ranges.append(Range(name, r["low"], r["high"], r["scale"], r["levels"]))
         except ValueError as e:
             raise SceneError(f"{path}: [{where}]: {e}") from None
+    if opts["design"] == "grid":
+        size = math.prod(r.levels for r in ranges)
+        if size > MAX_MEMBERS:
+            raise SceneError(f"{path}: [parameters.*] levels: the grid has {size} members (the product of the levels); "
+                             f"a sweep file may ask for at most {MAX_MEMBERS}: use fewer levels")
     return SweepFile(path, text, opts, ranges)
 
 

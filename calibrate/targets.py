@@ -152,8 +152,11 @@ def _delimiter(header: str) -> str:
     return ","
 
 
-def _parse_row(line: str, delim: str) -> list[str]:
-    return next(csv.reader([line], delimiter=delim), [])
+def _parse_row(line: str, delim: str, where: str = "") -> list[str]:
+    try:
+        return next(csv.reader([line], delimiter=delim), [])
+    except csv.Error as e:  # e.g. a cell longer than the csv module's field limit
+        raise TargetError(f"{where}: not a CSV row ({e}); each row holds plain numbers separated by '{delim}'") from None
 
 
 def _resolve_columns(path: str, lineno: int, header: list[str]) -> dict[str, int]:
@@ -239,7 +242,7 @@ def read_lab_curve(path) -> LabCurve:
 
     header_line, header_text = content[0]
     delim = _delimiter(header_text)
-    header = [h.strip() for h in _parse_row(header_text, delim)]
+    header = [h.strip() for h in _parse_row(header_text, delim, f"{path}: line {header_line}")]
     try:
         [float(h) for h in header]
         numeric_header = True
@@ -255,7 +258,7 @@ def read_lab_curve(path) -> LabCurve:
 
     lines, values = [], []
     for lineno, line in content[1:]:
-        row = _parse_row(line, delim) if line.strip() else []
+        row = _parse_row(line, delim, f"{path}: line {lineno}") if line.strip() else []
         if not any(c.strip() for c in row):
             raise TargetError(f"{path}: line {lineno}: empty row; remove it (an empty row inside the data "
                               f"often means two files were joined)")
@@ -515,6 +518,8 @@ def _load_toml(path: str, what: str) -> dict:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise TargetError(f"{path}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise TargetError(f"{path}: not valid TOML here: arrays or tables nested too deeply; flatten them") from None
 
 
 def read_targets(path) -> SummaryTargets:
@@ -528,8 +533,8 @@ def read_targets(path) -> SummaryTargets:
             raise TargetError(f"{path}: {key}: unknown top-level key{_suggest(key, ('targets', 'source'))}; "
                               f"the file holds an optional source = \"...\" and a [targets] table")
     if "targets" not in data:
-        raise TargetError(f"{path}: no [targets] table; write e.g.\n[targets]\nucs_mpa = 200.0\n"
-                          f"young_gpa = {{ value = 69.0, tolerance = 0.03, weight = 1.0 }}")
+        raise TargetError(f"{path}: no [targets] table; add one, e.g. a line [targets] followed by ucs_mpa = 200.0 "
+                          f"and young_gpa = {{ value = 69.0, tolerance = 0.03, weight = 1.0 }}")
     source = data.get("source", path)
     if not isinstance(source, str):
         raise TargetError(f"{path}: source: must be a string, got {type(source).__name__}")
@@ -606,7 +611,8 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
     relative scatter (DEFAULT_TOLERANCE where none is published).
     """
     if name not in ROCKS:
-        raise TargetError(f"unknown rock '{name}'{_suggest(name, ROCKS)}; available: {', '.join(ROCKS)}")
+        raise TargetError(f"unknown rock '{name}'{_suggest(name, ROCKS)}; available: {', '.join(ROCKS)} "
+                          f"(`bpmjax-calibrate rocks` lists them with their figures)")
     r = ROCKS[name]
     spread = {m: s for m, s in (("ucs_mpa", r.ucs_spread_mpa), ("young_gpa", r.young_spread_gpa),
                                 ("poisson", r.poisson_spread)) if s is not None}

@@ -239,3 +239,46 @@ def test_python_dash_m_bpmjax():
                           env=env, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "usage: bpmjax" in done.stdout and "run" in done.stdout and "ucs" in done.stdout
+
+
+# ---------------------------------------------------------------- numbers a run cannot step
+TWO = """
+[simulation]
+dt = "auto"
+steps = 10
+precision = "{precision}"
+
+[particles]
+positions = [[0.0, 0.0, 0.0], [1.0e-3, 0.0, 0.0]{third}]
+radii = [5.0e-4, 5.0e-4{third_r}]
+density = {density}
+
+[beams]
+youngs_modulus = {modulus}
+"""
+
+
+@pytest.mark.parametrize("edit, words", [
+    (dict(density="nan"), "[particles] density: expected a positive finite number, got nan"),
+    (dict(density="-2650.0"), "[particles] density: expected a positive finite number"),
+    (dict(modulus="inf"), "[beams] youngs_modulus: expected a positive finite number, got inf"),
+    (dict(density="1e-320"), "particle 0 has mass 0 kg"),  # positive, but no mass in float64
+    (dict(modulus="1e308"), "beam 0 (particles 0 and 1)"),  # two particles: the dense eigenvalue path
+    (dict(modulus="1e308", third=", [2.0e-3, 0.0, 0.0]", third_r=", 5.0e-4"), "beam 0 (particles 0 and 1)"),  # Lanczos
+    (dict(modulus="1e39", precision="float32"), "[beams] youngs_modulus: not a finite number in float32"),
+])
+def test_numbers_a_run_cannot_step_are_refused_in_one_line(tmp_path, capfd, edit, words):
+    """NaN, infinities and numbers beyond the precision end as one line before LAPACK or ARPACK see them
+    (capfd: LAPACK writes its complaints straight to the process's stderr)."""
+    from bpmjax.cli import main
+
+    values = {**dict(precision="float64", third="", third_r="", density="2650.0", modulus="1.0e10"), **edit}
+    scene = tmp_path / "s.toml"
+    scene.write_text(TWO.format(**values))
+    out = tmp_path / "out"
+    assert main(["run", str(scene), "--out", str(out), "--quiet"]) == 2
+    captured = capfd.readouterr()
+    line = _one_line(captured.err, "bpmjax: error: ")
+    assert words in line and str(scene) in line
+    assert "DLASCL" not in captured.out + captured.err and "Warning" not in captured.err
+    assert not (out / "run.h5").exists() and not (out / "run.h5.tmp").exists()

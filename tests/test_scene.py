@@ -114,3 +114,77 @@ def test_shipped_example_parses():
     here = os.path.dirname(__file__)
     scene = parse_scene(os.path.join(here, "..", "examples", "block.toml"))
     assert len(scene.particles["positions"]) == 216
+
+
+# ---------------------------------------------------------------- contacts-only (granular) scenes
+def granular_scene(beams: str = "") -> str:
+    """45 unbonded spheres (a 3 x 3 x 5 lattice with gaps) falling onto a floor: contacts only."""
+    pos = [[i * 1.1e-3, j * 1.1e-3, 0.6e-3 + k * 1.1e-3] for i in range(3) for j in range(3) for k in range(5)]
+    return f"""
+[simulation]
+dt = "auto"
+steps = 120
+output_every = 40
+precision = "float64"
+gravity = [0.0, 0.0, -9.81]
+
+[particles]
+positions = {pos}
+radii = {[5e-4] * len(pos)}
+density = 2650.0
+{beams}
+[contacts]
+youngs_modulus = 1.0e8
+
+[[walls]]
+name = "floor"
+point = [0.0, 0.0, 0.0]
+normal = [0.0, 0.0, 1.0]
+youngs_modulus = 1.0e8
+"""
+
+
+@pytest.mark.parametrize("beams", ["", "[beams]\npairs = []\n"], ids=["no [beams] table", "pairs = []"])
+def test_contacts_only_scene_runs_and_writes_empty_beam_data(tmp_path, beams):
+    scene = write(tmp_path, granular_scene(beams))
+    out = tmp_path / "out"
+    assert main(["run", scene, "--out", str(out), "--quiet"]) == 0
+    with h5py.File(out / "run.h5") as f:
+        t = f["time"].shape[0]
+        assert t == 4 and f.attrs["status"] == "complete"
+        assert f["positions"].shape == (t, 45, 3)
+        assert f["beam_pairs"].shape == (0, 2)
+        assert f["beam_broken"].shape == (t, 0) and f["beam_damage"].shape == (t, 0)
+        assert np.all(f["energy/beam"][()] == 0.0)
+        # the step came from the contacts; gravity moved the spheres down
+        assert 0 < f.attrs["dt"] < np.inf
+        assert np.all(f["positions"][-1, :, 2] < f["positions"][0, :, 2])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_beams"] == 0 and summary["broken_beams"] == 0
+    assert not any(p.endswith(".tmp") for p in os.listdir(out))
+
+
+def test_zero_beams_found_and_the_beam_modulus(tmp_path):
+    from bpmjax.io.scene import scene_plan
+
+    # pairs = "auto" bonds nothing here (the gaps are wider than gap_tolerance): no modulus needed
+    plan = scene_plan(parse_scene("g.toml", text=granular_scene("[beams]\npairs = \"auto\"\n")))
+    assert plan.beam_pairs.shape == (0, 2) and plan.beams["youngs_modulus"] is None
+    # a beam needs its modulus: the message names the key
+    bonded = BASE.replace("youngs_modulus = 1.0e10\n", "")
+    with pytest.raises(ValueError, match=r"\[beams\] youngs_modulus: required key is missing \(the scene has 2 beams\)"):
+        scene_plan(parse_scene("b.toml", text=bonded))
+
+
+def test_auto_time_step_without_beams_or_contacts_asks_for_dt(tmp_path, capsys):
+    text = granular_scene().split("[contacts]")[0]  # no beams, no contacts, no walls: nothing sets a step
+    scene = write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["run", scene, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "[simulation] dt" in err and "give dt in seconds" in err
+    assert not (out / "run.h5").exists() and not (out / "run.h5.tmp").exists()
+    # with dt given it runs (free fall)
+    scene = write(tmp_path, text.replace('dt = "auto"', "dt = 1.0e-6"), "given.toml")
+    assert main(["run", scene, "--out", str(out), "--quiet"]) == 0

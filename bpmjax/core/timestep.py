@@ -139,7 +139,9 @@ def choose_time_step(model, params, state, dt="auto", safety: float = 0.5) -> tu
         if dt != "auto":
             raise TimeStepError(f'dt must be a number of seconds or "auto", got {dt!r}')
         if not np.isfinite(limit):
-            raise TimeStepError("dt = 'auto' needs something that vibrates (beams or contacts); give dt in seconds")
+            # no beam between free particles and no contacts (e.g. a scene without beams or [contacts])
+            raise TimeStepError('dt = "auto" takes the step from the stiffness of beams and contacts, and this scene has '
+                                'neither (no beam between free particles, no [contacts] section); give dt in seconds')
         return float(safety * limit), crit
     dt = float(dt)
     if dt <= 0:

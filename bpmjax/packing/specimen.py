@@ -30,6 +30,15 @@ REQUIRED_ATTRS = ("generator", "parameters", "seed", "bpmjax_version")
 #: refilling, as the seed paper's UCS specimen (21,432)
 DEFAULT_R_MIN = 1.14e-3
 DEFAULT_R_MAX = 1.58e-3
+#: the most spheres a specimen may hold (a packing asked for more is refused before it starts,
+#: a file holding more is refused before it is read): about 100 times the seed paper's specimen
+MAX_SPHERES = 2_000_000
+#: the most beams a specimen file may hold (16 per sphere of the largest specimen)
+MAX_BEAMS = 16 * MAX_SPHERES
+#: the most layers (material tags) a specimen may have
+MAX_LAYERS = 1024
+#: volume fraction of a random sphere packing, for the estimate of a packing's size
+PACKING_FRACTION = 0.64
 
 
 class SpecimenError(InputError):
@@ -42,6 +51,10 @@ def bpmjax_version() -> str:
         return importlib.metadata.version("bpmjax")
     except importlib.metadata.PackageNotFoundError:
         return "0.1.0"
+
+
+def _first(mask) -> int:
+    return int(np.flatnonzero(mask)[0])
 
 
 def _problem(positions, radii, layer, beam_pairs) -> str | None:
@@ -61,15 +74,36 @@ def _problem(positions, radii, layer, beam_pairs) -> str | None:
         if arrays[name].shape != shape:
             return f"dataset '{name}' has shape {arrays[name].shape}, expected {shape} for N = {n}"
     for name in ("positions", "radii"):
-        if not np.all(np.isfinite(arrays[name])):
-            return f"dataset '{name}' holds NaN or infinite values"
+        finite = np.isfinite(arrays[name]).reshape(n, -1).all(axis=1)
+        if not np.all(finite):
+            k = _first(~finite)
+            return f"dataset '{name}' holds NaN or infinite values (sphere {k}: {arrays[name][k].tolist()})"
     if np.any(radii <= 0):
-        return "dataset 'radii' holds radii <= 0"
-    if np.any(layer < 0):
-        return "dataset 'layer' holds negative layer indices"
-    if len(beam_pairs) and (beam_pairs.min() < 0 or beam_pairs.max() >= n
-                            or np.any(beam_pairs[:, 0] == beam_pairs[:, 1])):
-        return f"dataset 'beam_pairs' holds indices outside [0, {n}) or self-pairs"
+        k = _first(radii <= 0)
+        return f"dataset 'radii' holds radii <= 0 (sphere {k} has radius {float(radii[k]):g} m); every radius must be positive"
+    if np.any(layer < 0) or np.any(layer >= MAX_LAYERS):
+        k = _first((layer < 0) | (layer >= MAX_LAYERS))
+        return (f"dataset 'layer' holds layer index {int(layer[k])} (sphere {k}); layers are integers from 0 to "
+                f"{MAX_LAYERS - 1}")
+    if len(beam_pairs):
+        bad = (beam_pairs < 0).any(axis=1) | (beam_pairs >= n).any(axis=1) | (beam_pairs[:, 0] == beam_pairs[:, 1])
+        if np.any(bad):
+            k = _first(bad)
+            return (f"dataset 'beam_pairs' holds indices outside [0, {n}) or self-pairs (row {k}: "
+                    f"{beam_pairs[k].tolist()})")
+    return None
+
+
+def _too_large(shapes: dict) -> str | None:
+    """Refuse sizes no run can hold before the arrays are read (a damaged header may claim anything)."""
+    n = shapes["radii"][0] if len(shapes["radii"]) == 1 else 0
+    if n > MAX_SPHERES:
+        return f"dataset 'radii' holds {n} spheres, more than the {MAX_SPHERES} a specimen may hold"
+    for name, shape in shapes.items():
+        size = int(np.prod(shape, dtype=object)) if shape else 1
+        limit = 2 * MAX_BEAMS if name == "beam_pairs" else 3 * MAX_SPHERES
+        if size > limit:
+            return f"dataset '{name}' has shape {shape}, more values than a specimen may hold ({limit})"
     return None
 
 
@@ -156,19 +190,52 @@ def read_specimen(path) -> Specimen:
             if missing:
                 raise SpecimenError(f"specimen file {path} is incomplete: missing "
                                     f"{', '.join(missing)}; {remedy}")
+            too_large = _too_large({name: f[name].shape for name in DATASETS})
+            if too_large:
+                raise SpecimenError(f"specimen file {path} is malformed: {too_large}; {remedy}")
             arrays = [f[name][()] for name in DATASETS]
             attrs = {key: value.item() if isinstance(value, np.generic) else value
                      for key, value in f.attrs.items()}
         attrs["parameters"] = json.loads(attrs["parameters"])
     except SpecimenError:
         raise
-    except (OSError, KeyError, ValueError, TypeError) as err:
+    except (OSError, KeyError, ValueError, TypeError, RuntimeError) as err:
         raise SpecimenError(f"specimen file {path} is corrupt or truncated ({err}); "
                             f"{remedy}") from err
     problem = _problem(*(np.asarray(a) for a in arrays))
     if problem:
         raise SpecimenError(f"specimen file {path} is malformed: {problem}; {remedy}")
     return Specimen(*arrays, attrs=attrs)
+
+
+def estimated_spheres(volume: float, r_min: float, r_max: float) -> float:
+    """About how many spheres of radii uniform in [r_min, r_max] m fill ``volume`` m^3 (before refilling)."""
+    mean_cube = (r_max**4 - r_min**4) / (4.0 * (r_max - r_min)) if r_max > r_min else r_min**3
+    return PACKING_FRACTION * volume / (4.0 / 3.0 * np.pi * mean_cube)
+
+
+def check_packing_size(boundary: SDF, r_min, r_max, radius_list=None):
+    """Refuse a packing that would hold more than ``MAX_SPHERES`` spheres, before it starts.
+
+    Radii that are not positive finite numbers are left to the packer's own message."""
+    if radius_list is not None:
+        radii = np.asarray(radius_list, dtype=np.float64).ravel()
+        if radii.size == 0 or not np.all(np.isfinite(radii)) or np.any(radii <= 0):
+            return
+        r_min = float(radii.min()) if r_min is None else r_min
+        r_max = float(radii.max()) if r_max is None else r_max
+    try:
+        lo, hi = float(r_min), float(r_max)
+    except (TypeError, ValueError):
+        return
+    if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo <= hi):
+        return
+    with np.errstate(over="ignore"):
+        n = estimated_spheres(boundary.volume(), lo, hi)
+    if not n <= MAX_SPHERES:
+        raise SpecimenError(f"the packing would hold about {n:.3g} spheres (radii {lo:g} to {hi:g} m in "
+                            f"{boundary.volume():.3g} m^3), more than the {MAX_SPHERES} a specimen may hold; use "
+                            f"larger radii or a smaller specimen (lengths in m)")
 
 
 def pack(shape: str | SDF = "cylinder", *, diameter: float = 0.05, height: float = 0.1,
@@ -194,6 +261,9 @@ def pack(shape: str | SDF = "cylinder", *, diameter: float = 0.05, height: float
     if not gap_tolerance >= 0:
         raise SpecimenError(f"gap_tolerance must be >= 0 (a fraction of the mean radius sum), "
                             f"got {gap_tolerance!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise SpecimenError(f"seed must be an integer >= 0, got {seed!r}")
+    check_packing_size(boundary, r_min, r_max, radius_list)
     packing = sem_pack(boundary, r_min, r_max, radius_list=radius_list, seed=seed, refill=refill,
                        r_fill_min=r_fill_min, refill_levels=refill_levels, progress=progress)
     beams = bond_pairs(packing.positions, packing.radii, gap_tolerance)

@@ -55,8 +55,9 @@ import numpy as np
 from bpmjax.core import engine
 from bpmjax.core.engine import energies
 from bpmjax.core.errors import InputError
+from bpmjax.core.model import BREAKAGE_MODES
 from bpmjax.host import runner
-from bpmjax.io.config import SceneError, read_toml, validate_section
+from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
 from bpmjax.io.output import RunWriter
 from bpmjax.io.scene import SCHEMA
 from bpmjax.packing.specimen import pack, read_specimen
@@ -69,45 +70,47 @@ DEFAULT_SPECIMEN = os.path.join(os.path.dirname(os.path.dirname(__file__)), "dat
 UCS_SCHEMA = {
     "specimen": {
         "file": ("str", None),
-        "diameter": ("number", 0.02),
-        "height": ("number", 0.04),
-        "r_min": ("number", 1.0e-3),
-        "r_max": ("number", 1.4e-3),
-        "seed": ("int", 0),
+        "diameter": ("positive", 0.02),
+        "height": ("positive", 0.04),
+        "r_min": ("positive", 1.0e-3),
+        "r_max": ("positive", 1.4e-3),
+        "seed": ("natural", 0),
         "refill": ("bool", False),
-        "gap_tolerance": ("number", 0.2),
+        "gap_tolerance": ("fraction", 0.2),
     },
     "beams": {
         **SCHEMA["beams"],
-        "youngs_modulus": ("material", 7.3e12),
-        "strain_threshold": ("material", 6.8e-3),
-        "angle_threshold": ("material", 3.4e-2),
-        "weibull_modulus": ("material", 6.0),
+        "youngs_modulus": ("material:positive", 7.3e12),
+        "strain_threshold": ("material:positive", 6.8e-3),
+        "angle_threshold": ("material:positive", 3.4e-2),
+        "weibull_modulus": ("material:positive", 6.0),
     },
     # contact modulus: absent = the beam modulus (so that every stiffness scales with E_b
     # and the macroscopic E scales exactly with it); platens rigid by default
-    "contacts": {**SCHEMA["contacts"], "youngs_modulus": ("number", None), "friction": ("number", 0.5),
-                 "max_speed": ("number", 0.5), "steps_per_contact": ("number", 8.0)},
+    "contacts": {**SCHEMA["contacts"], "youngs_modulus": ("positive", None), "friction": ("nonnegative", 0.5),
+                 "max_speed": ("positive", 0.5), "steps_per_contact": ("positive", 8.0)},
     "platens": {
-        "speed": ("number", 0.1),
-        "youngs_modulus": ("number", float("inf")),
-        "poisson": ("number", 0.3),
-        "friction": ("number", 0.0),
+        "speed": ("positive", 0.1),
+        "youngs_modulus": ("modulus", float("inf")),
+        "poisson": ("poisson", 0.3),
+        "friction": ("nonnegative", 0.0),
     },
     "loading": {
-        "strain_limit": ("number", 0.02),
-        "stop_fraction": ("number", 0.5),
-        "max_steps": ("int", 200000),
+        "strain_limit": ("open_fraction", 0.02),
+        "stop_fraction": ("open_fraction", 0.5),
+        "max_steps": ("count", 200000),
     },
     "simulation": {
         "dt": ("dt", "auto"),
-        "dt_safety": ("number", 0.5),
+        "dt_safety": ("positive", 0.5),
         "precision": ("str", "float32"),
-        "curve_every": ("int", 20),
-        "output_every": ("int", 1000),
+        "curve_every": ("count", 20),
+        "output_every": ("count", 1000),
     },
-    "damping": {"local": ("number", 0.0), "viscous": ("number", 8.0e4)},
+    "damping": {"local": ("local_damping", 0.0), "viscous": ("nonnegative", 8.0e4)},
 }
+#: the two platens are walls of the UCS test (the per-step record of each is kept: caps max_steps)
+N_PLATENS = 2
 
 PAPER_PRESET = {
     "specimen": {"diameter": 0.05, "height": 0.1, "r_min": 1.14e-3, "r_max": 1.58e-3, "refill": True},
@@ -126,7 +129,10 @@ class UCSConfig:
 
 
 def load_config(path: str | None = None, text: str | None = None, overrides: dict | None = None) -> UCSConfig:
-    """Validate a UCS config file (all keys optional; defaults above). ``overrides``: {section: {key: value}}."""
+    """Validate a UCS config file (all keys optional; defaults above). ``overrides``: {section: {key: value}}.
+
+    Every value is checked against its kind (NaN, infinite, negative or zero where a positive
+    number is needed are refused, naming the key); errors are ``SceneError`` lines naming the file."""
     data: dict = {}
     if path is not None or text is not None:
         text, data = read_toml(path or "<config>", text)
@@ -135,16 +141,27 @@ def load_config(path: str | None = None, text: str | None = None, overrides: dic
         if section not in UCS_SCHEMA:
             raise SceneError(f"{path}: unknown section [{section}]; known sections: {', '.join(UCS_SCHEMA)}")
     for section, vals in (overrides or {}).items():
-        data.setdefault(section, {}).update(vals)
+        if not isinstance(data.setdefault(section, {}), dict):
+            raise SceneError(f"{path}: [{section}] must be a table")
+        data[section].update(vals)
     sections = {s: validate_section(path, s, data.get(s, {}), keys) for s, keys in UCS_SCHEMA.items()}
     sim = sections["simulation"]
     if sim["precision"] not in ("float32", "float64"):
         raise SceneError(f'{path}: [simulation] precision: expected "float32" or "float64", got {sim["precision"]!r}')
-    if sections["platens"]["speed"] <= 0:
-        raise SceneError(f"{path}: [platens] speed: expected a positive speed (m/s)")
-    if sim["curve_every"] <= 0 or sim["output_every"] % sim["curve_every"]:
+    if sim["output_every"] % sim["curve_every"]:
         raise SceneError(f"{path}: [simulation] output_every must be a positive multiple of curve_every ({sim['curve_every']})")
+    limit = record_step_limit(0, N_PLATENS)
+    if sections["loading"]["max_steps"] > limit:
+        raise SceneError(f"{path}: [loading] max_steps: {sections['loading']['max_steps']} steps is more than one run "
+                         f"records (every step's energies and platen forces are kept in memory, at most {limit} steps); "
+                         f"give fewer steps")
+    bm = sections["beams"]
+    if bm["breakage"] not in BREAKAGE_MODES:
+        raise SceneError(f"{path}: [beams] breakage: expected one of {', '.join(BREAKAGE_MODES)}, got {bm['breakage']!r}")
     sp = sections["specimen"]
+    if sp["r_min"] > sp["r_max"]:
+        raise SceneError(f"{path}: [specimen] r_min: {sp['r_min']:g} m is above r_max = {sp['r_max']:g} m; "
+                         f"give r_min <= r_max")
     if sp["file"] is not None and not os.path.isabs(sp["file"]) and path not in ("<defaults>", "<config>"):
         sp["file"] = os.path.join(os.path.dirname(os.path.abspath(path)), sp["file"])
     return UCSConfig(path, text or "", sections)
