@@ -55,7 +55,9 @@ class RunWriter:
         def ext(name, shape, dtype=np.float64):
             # chunks must have positive sizes: a scene with no beams (contacts only) has shape (0,)
             chunk = (1,) + tuple(max(1, d) for d in shape) if shape else (256,)
-            f.create_dataset(name, shape=(0,) + shape, maxshape=(None,) + shape, dtype=dtype, chunks=chunk)
+            # a zero-width dataset must be resizable in that axis too (h5py: chunk <= max shape)
+            grow = (None,) + tuple(None if d == 0 else d for d in shape)
+            f.create_dataset(name, shape=(0,) + shape, maxshape=grow, dtype=dtype, chunks=chunk)
 
         ext("time", ())
         ext("positions", (n, 3))
