@@ -3,15 +3,19 @@
 Exit codes: 0 done; 2 bad input (``InputError``, a missing or unwritable file: one line,
 never a traceback); 3 a run stopped by a detected fault (``SimulationError``); 4 a UCS test
 that is not quasi-static; 70 an internal error (a bug: the traceback, then one line asking
-for a report); 130 interrupted.
+for a report); 130 interrupted (SIGINT or SIGTERM: ``run`` and ``ucs`` keep their work in run.h5,
+status "interrupted", and print the command that resumes it).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
+import shlex
 import sys
 import time
+
+import numpy as np
 
 
 def _enable_x64():
@@ -25,25 +29,58 @@ def _enable_x64():
     jax.config.update("jax_enable_x64", True)
 
 
-def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
-    """Run a scene file and write DIR/run.h5, DIR/run.xdmf, DIR/summary.json. Returns the summary."""
+RUN_OUTPUTS = ("run.h5", "run.xdmf", "summary.json")
+
+
+def run_scene(scene_path: str, out_dir: str, progress: bool = True, *, resume: bool = False, overwrite: bool = False,
+              interrupt=None, resume_command: str | None = None, max_call_steps: int | None = None) -> dict:
+    """Run a scene file and write DIR/run.h5, DIR/run.xdmf, DIR/summary.json. Returns the summary.
+
+    ``resume``: continue the interrupted run in ``out_dir`` (its inputs must match); ``overwrite``:
+    replace a finished one (else refused).  ``interrupt``: ``"signals"`` (SIGINT / SIGTERM stop the run
+    and keep its work, as the command does) or ``interrupt(steps_done) -> bool``; an interrupted run
+    is closed with status "interrupted" and its checkpoint, then ``runner.Interrupted`` is raised."""
     from bpmjax.io.scene import parse_scene
 
     _enable_x64()
+    from bpmjax.io.output import prepare_out_dir
+
+    prepare_out_dir(out_dir, resume=resume, overwrite=overwrite, outputs=RUN_OUTPUTS)
     scene = parse_scene(scene_path)
     from bpmjax.io.scene import build_scene
     from bpmjax.host import runner
-    from bpmjax.core.errors import SimulationError
-    from bpmjax.io.output import RunWriter
+    from bpmjax.core.errors import InputError, SimulationError
+    from bpmjax.io.output import RunWriter, digest
     from bpmjax.core.engine import energies
     from bpmjax.core import beams
+
+    saved = None
+    if resume:  # what the text says is checked before anything is built
+        saved = _saved_run(out_dir)
+        _refuse_other_inputs(out_dir, saved, {"scene text": scene.text, "precision": scene.simulation["precision"]},
+                             "the scene it was started with")
 
     t0 = time.perf_counter()
     model, params, state, info = build_scene(scene)
     sim = scene.simulation
     steps = sim["steps"]
     every = sim["output_every"] or max(1, steps // 20)
-    writer = RunWriter(out_dir, model, scene.text, group_names=info["group_names"], wall_names=info["wall_names"])
+    topo = model.topology
+    inputs = {"scene text": scene.text, "precision": model.spec.precision, "time step": repr(float(info["dt"])),
+              "specimen": digest(np.asarray(state.position, np.float32), np.asarray(topo.radius, np.float32),
+                                 topo.beam_i, topo.beam_j)}
+    checkpoint = None
+    names = dict(group_names=info["group_names"], wall_names=info["wall_names"])
+    if resume:
+        path = os.path.join(out_dir, "run.h5")
+        _refuse_other_inputs(out_dir, saved, inputs, "the scene it was started with")
+        try:
+            checkpoint = runner.Checkpoint.from_arrays(state, saved["state"], saved["attrs"], saved["measures"])
+        except ValueError as e:
+            raise InputError(f"{path}: cannot resume: {e}; pass --overwrite instead of --resume to start again") from None
+        writer = RunWriter.reopen(out_dir, model, **names)
+    else:
+        writer = RunWriter(out_dir, model, scene.text, **names)
 
     def on_frame(s, meas):
         e = {k: float(v) for k, v in energies(model, params, s).items()}
@@ -56,7 +93,7 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
     print(
         f"scene {scene_path}: {model.spec.n_particles} particles, {model.spec.n_beams} beams, "
         f"dt = {info['dt']:.4g} s (critical {info['critical_time_step']['critical']:.4g} s), {steps} steps, "
-        f"{model.spec.precision}"
+        f"{model.spec.precision}" + (f"; resuming at step {checkpoint.steps}" if checkpoint is not None else "")
     )
     status = "complete"
     checks = dict(
@@ -64,21 +101,37 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
         domain=None if sim["domain"] == "off" else sim["domain"],
         critical_time_step=info["critical_time_step"]["critical"],
     )
-    try:
-        result = runner.run(model, params, state, steps, every, on_frame=on_frame, on_chunk=on_chunk, progress=progress,
-                            keep_frames=False, **checks)
-    except SimulationError as err:
-        # keep what was run: the frames written so far, the per-step measures up to the last sound chunk
-        writer.close(err.result.measures, status=f"failed: {err}", extra_attrs={"dt": info["dt"]})
-        with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-            json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": err.result.steps,
-                       "dt_s": info["dt"], "status": f"failed: {err}", "failed_step": err.step,
-                       "failed_quantity": err.quantity}, fh, indent=2)
-        raise
-    except BaseException:
-        writer.abort()
-        raise
-    writer.close(result.measures, status=status, extra_attrs={"dt": info["dt"]})
+
+    def broken_beams(s):
+        return int(round(float(beams.broken_count(model.spec, s.damage)))) if model.spec.n_beams else 0
+
+    with runner.interrupt_context(interrupt) as stop:  # open until the outputs are closed
+        try:
+            result = runner.run(model, params, state, steps, every, on_frame=on_frame, on_chunk=on_chunk,
+                                progress=progress, keep_frames=False, interrupt=stop, resume=checkpoint,
+                                max_call_steps=max_call_steps, **checks)
+        except SimulationError as err:
+            # keep what was run: the frames written so far, the per-step measures up to the last sound call
+            writer.close(err.result.measures, status=f"failed: {err}", extra_attrs={"dt": info["dt"]})
+            with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+                json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": err.result.steps,
+                           "dt_s": info["dt"], "status": f"failed: {err}", "failed_step": err.step,
+                           "failed_quantity": err.quantity, "broken_beams": broken_beams(err.result.state)}, fh, indent=2)
+            raise
+        except BaseException:
+            writer.abort()
+            raise
+        if result.interrupted:
+            writer.close(result.measures, status="interrupted", extra_attrs={"dt": info["dt"]},
+                         checkpoint=result.checkpoint(), inputs=inputs, resume_command=resume_command)
+            with open(os.path.join(out_dir, "summary.json"), "w") as fh:
+                json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": result.steps,
+                           "dt_s": info["dt"], "final_time_s": float(result.state.time),
+                           "broken_beams": broken_beams(result.state), "wall_seconds": result.wall_seconds,
+                           "status": "interrupted"}, fh, indent=2)
+            raise runner.Interrupted(f"interrupted at step {result.steps} of {steps}", writer.path, result.steps, steps,
+                                     writer.frames)
+        writer.close(result.measures, status=status, extra_attrs={"dt": info["dt"]})
     summary = {
         "n_particles": model.spec.n_particles,
         "n_beams": model.spec.n_beams,
@@ -86,8 +139,8 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
         "dt_s": info["dt"],
         "critical_time_step_s": info["critical_time_step"]["critical"],
         "final_time_s": float(result.state.time),
-        "broken_beams": int(round(float(beams.broken_count(model.spec, result.state.damage)))) if model.spec.n_beams else 0,
-        "wall_seconds": time.perf_counter() - t0,
+        "broken_beams": broken_beams(result.state),
+        "wall_seconds": time.perf_counter() - t0 + (checkpoint.wall_seconds if checkpoint is not None else 0.0),
         "status": status,
     }
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
@@ -96,18 +149,59 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True) -> dict:
     return summary
 
 
+def _saved_run(out_dir) -> dict:
+    """The checkpoint of the interrupted run in ``out_dir`` (``InputError`` when there is none)."""
+    from bpmjax.core.errors import InputError
+    from bpmjax.io.output import read_checkpoint
+
+    path = os.path.join(out_dir, "run.h5")
+    try:
+        return read_checkpoint(path)
+    except KeyError:
+        raise InputError(f"{path}: nothing to resume: it holds no checkpoint; pass --overwrite to start again") from None
+
+
+def _refuse_other_inputs(out_dir, saved: dict, now: dict, started_with: str):
+    """``InputError`` naming the inputs in ``now`` that differ from those the interrupted run was started with."""
+    from bpmjax.core.errors import InputError
+    from bpmjax.io.output import differing_inputs
+
+    differ = differing_inputs({k: saved["inputs"].get(k) for k in now}, now)
+    if differ:
+        raise InputError(f"{os.path.join(out_dir, 'run.h5')}: cannot resume: the {', '.join(differ)} differ from the "
+                         f"interrupted run's; rerun with {started_with}, or pass --overwrite instead of --resume to "
+                         f"start again")
+
+
+def resume_command(argv) -> str:
+    """The command line that continues an interrupted command: ``argv`` with --resume (and no --overwrite)."""
+    args = [a for a in argv if a != "--overwrite"]
+    if "--resume" not in args:
+        args.append("--resume")
+    return shlex.join(["bpmjax", *args])
+
+
 def _cmd_run(args) -> int:
-    run_scene(args.scene, args.out, progress=not args.quiet)
+    run_scene(args.scene, args.out, progress=not args.quiet, resume=args.resume, overwrite=args.overwrite,
+              interrupt="signals", resume_command=resume_command(args.argv))
     return 0
+
+
+UCS_OUTPUTS = ("curve.csv", "summary.json", "curve.png", "cracks.png", "run.h5", "run.xdmf")
 
 
 def _cmd_ucs(args) -> int:
     import warnings
 
-    from bpmjax.scenes.ucs import PAPER_PRESET, build_ucs, load_config, run_ucs
+    from bpmjax.io.output import prepare_out_dir
+    from bpmjax.scenes.ucs import PAPER_PRESET, build_ucs, config_inputs, load_config, run_ucs
 
+    prepare_out_dir(args.out, resume=args.resume, overwrite=args.overwrite, outputs=UCS_OUTPUTS)
     overrides = PAPER_PRESET if args.paper else None
     cfg = load_config(args.config, overrides=overrides)
+    if args.resume:  # the config is checked before the specimen is packed and built (run_ucs checks the rest)
+        _refuse_other_inputs(args.out, _saved_run(args.out), config_inputs(cfg),
+                             "the config (and --paper) it was started with")
     setup = build_ucs(cfg, specimen_path=args.specimen, progress=not args.quiet)
     print(
         f"UCS test: {setup.model.spec.n_particles} particles, {setup.n_beams} beams, "
@@ -121,7 +215,8 @@ def _cmd_ucs(args) -> int:
         warnings.simplefilter("always")
         try:
             res = run_ucs(setup, out_dir=args.out, progress=not args.quiet,
-                          quasi_static="warn" if args.allow_dynamic else "raise")
+                          quasi_static="warn" if args.allow_dynamic else "raise", resume=args.resume,
+                          interrupt="signals", resume_command=resume_command(args.argv))
         except QuasiStaticError as err:
             failed, res = err, err.result
     for w in caught:
@@ -141,6 +236,17 @@ def _cmd_ucs(args) -> int:
     return 0
 
 
+def _add_run_options(p):
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the interrupted run in --out (Ctrl-C or SIGTERM keeps its state in run.h5) to the result an "
+        "uninterrupted run gives; the scene / config, specimen and precision must be the same",
+    )
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the finished run in --out (a folder with run.h5 or summary.json is refused otherwise)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="bpmjax",
@@ -155,6 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scene", help="scene file (.toml); its keys: docs/scene-files.md")
     p.add_argument("--out", required=True, help="output directory (created if missing)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_options(p)
     p.set_defaults(func=_cmd_run)
     u = sub.add_parser(
         "ucs",
@@ -178,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="accept a run that fails the quasi-static check (platen stresses differ by more than 5 %% before the peak): "
         "warn instead of exiting with code 4",
     )
+    _add_run_options(u)
     u.set_defaults(func=_cmd_ucs)
     try:
         from bpmjax.packing.cli import add_parser as add_pack
@@ -201,7 +309,9 @@ def main(argv=None) -> int:
     )
 
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     try:
         _enable_x64()
         return int(args.func(args) or 0)
@@ -211,8 +321,16 @@ def main(argv=None) -> int:
     except SimulationError as e:
         print(f"bpmjax: run stopped: {e}; the frames written so far are in the output directory (status 'failed')", file=sys.stderr)
         return EXIT_SIMULATION
-    except KeyboardInterrupt:
-        print("bpmjax: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        from bpmjax.host.runner import Interrupted
+
+        if isinstance(e, Interrupted):  # SIGINT / SIGTERM during a run: its work is kept
+            total = f" of {e.total}" if e.total is not None else ""
+            print(f"bpmjax: interrupted at step {e.steps}{total}: kept {e.path} (status 'interrupted': {e.frames} frames, "
+                  f"the per-step measures, the state to continue); resume with: {resume_command(args.argv)}",
+                  file=sys.stderr)
+        else:
+            print("bpmjax: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception:  # anything else is a bug in bpmjax
         return report_internal_error("bpmjax")

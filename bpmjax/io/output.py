@@ -13,20 +13,36 @@ run.h5 (SI units; T frames, N particles, B beams)::
     radii (N)                     m
     energy/kinetic, energy/beam, energy/contact (T)   J
     steps/<measure>               every step: time, kinetic, beam_energy, broken, group_force, ...
-    attrs: scene (the scene file text), status ("complete" or "failed: ..."), bpmjax_version
+    attrs: scene (the scene file text), status ("complete", "failed: ..." or "interrupted"), bpmjax_version
+    checkpoint/                   status "interrupted" only: what continues the run exactly
+      state/<leaf>                every leaf of the last State (dtype kept): position, ..., contact/neighbours/pairs,
+                                  contact/history, contact/wall_history, wall_position, wall_travel
+      extra/<name>                the scene's own record so far (UCS: the curve points)
+      attrs                       steps, frames (the frames on the schedule; a last one after them is the
+                                  state at the stop), frame_step, wall_seconds, energy_* (the energy check's
+                                  sums), neighbours_* (the contact list's layout reached: capacity, cell_capacity,
+                                  cell_size, origin, grid, skin, n_particles), inputs (JSON: what a resume must
+                                  match), resume (the command that continues it, when a command wrote it)
 
 The file is written as ``run.h5.tmp`` and renamed when closed, so a crash leaves no
 half-written ``run.h5``; a run stopped by a detected fault is closed with status
-"failed: ..." and keeps every frame written before it.
+"failed: ..." and keeps every frame written before it; an interrupted one with status
+"interrupted" and its checkpoint.  The final state of a run is always its last frame.
+A resume (:meth:`RunWriter.reopen`) works on a copy: ``run.h5`` stays as it was until
+the resumed run closes.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
+import shutil
 
 import h5py
 import numpy as np
 
 from bpmjax import __version__
+from bpmjax.core.errors import InputError
 
 
 class RunWriter:
@@ -69,6 +85,37 @@ class RunWriter:
         for k in ("kinetic", "beam", "contact"):
             ext(f"energy/{k}", ())
         self.frames = 0
+        self.frame_steps = []  # the step of each frame written by this writer
+        self.base_frames = 0  # frames kept from the run this one resumes
+
+    FRAME_DATASETS = ("time", "positions", "quaternions", "velocities", "angular_velocities", "beam_broken",
+                      "beam_damage", "energy/kinetic", "energy/beam", "energy/contact")
+
+    @classmethod
+    def reopen(cls, out_dir, model, group_names=(), wall_names=()):
+        """A writer that continues the interrupted ``DIR/run.h5``: a copy (``run.h5.tmp``) keeping its frames
+        on the schedule, without its per-step measures and checkpoint (the resumed run writes them again)."""
+        self = cls.__new__(cls)
+        self.dir = str(out_dir)
+        self.path = os.path.join(self.dir, "run.h5")
+        self.tmp = self.path + ".tmp"
+        self.model = model
+        self.group_names = list(group_names)
+        self.wall_names = list(wall_names)
+        shutil.copyfile(self.path, self.tmp)
+        self.f = h5py.File(self.tmp, "r+")
+        f = self.f
+        keep = int(f["checkpoint"].attrs["frames"])
+        for name in self.FRAME_DATASETS:
+            f[name].resize(keep, axis=0)
+        for name in ("steps", "walls", "checkpoint"):
+            if name in f:
+                del f[name]
+        f.attrs["status"] = "running"
+        self.frames = keep
+        self.frame_steps = []
+        self.base_frames = keep
+        return self
 
     def append(self, state, energies: dict):
         """Write one frame. ``energies``: {'kinetic','beam','contact'} in J."""
@@ -88,10 +135,28 @@ class RunWriter:
         f["beam_damage"][t] = d
         f["beam_broken"][t] = d >= 0.5
         self.frames += 1
+        self.frame_steps.append(int(np.asarray(state.step)))
 
-    def close(self, measures: dict | None = None, status: str = "complete", extra_attrs: dict | None = None):
-        """Store per-step measures, set the status, rename to run.h5 and write run.xdmf."""
+    def close(self, measures: dict | None = None, status: str = "complete", extra_attrs: dict | None = None,
+              checkpoint=None, inputs: dict | None = None, extra: dict | None = None, resume_command: str | None = None):
+        """Store per-step measures, set the status, rename to run.h5 and write run.xdmf.
+
+        ``checkpoint`` (a ``bpmjax.host.runner.Checkpoint``, for status "interrupted"): stored under
+        ``checkpoint/`` with ``inputs`` ({name: text}, what a resume must match), ``extra`` ({name:
+        array}, the scene's own record) and ``resume_command``."""
         f = self.f
+        if checkpoint is not None:
+            g = f.create_group("checkpoint")
+            for k, v in checkpoint.state_arrays().items():
+                g[f"state/{k}"] = v
+            for k, v in (extra or {}).items():
+                g[f"extra/{k}"] = np.asarray(v)
+            for k, v in checkpoint.attributes().items():
+                g.attrs[k] = v
+            g.attrs["frames"] = self.base_frames + sum(1 for s in self.frame_steps if s <= checkpoint.frame_step)
+            g.attrs["inputs"] = json.dumps(inputs or {})
+            if resume_command:
+                g.attrs["resume"] = resume_command
         for k, v in (measures or {}).items():
             f[f"steps/{k}"] = np.asarray(v)
         if self.group_names:
@@ -114,6 +179,115 @@ class RunWriter:
         finally:
             if os.path.exists(self.tmp):
                 os.remove(self.tmp)
+
+
+# a folder holding one of these holds a run: a command refuses it without --overwrite (or --resume)
+FINISHED_MARKERS = ("run.h5", "summary.json")
+
+
+def prepare_out_dir(out_dir, *, resume: bool = False, overwrite: bool = False, outputs=()) -> None:
+    """Check a command's ``--out`` folder before a run (``InputError``: one line, exit code 2).
+
+    A file is refused; a folder holding a run (``FINISHED_MARKERS``) is refused unless ``overwrite``
+    (then ``outputs``, the command's output names, are removed first, so that no old output stays
+    beside the new run) or ``resume`` (then it must hold an interrupted run.h5)."""
+    out_dir = str(out_dir)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise InputError(f"--out {out_dir}: is a file, not a folder; name a folder (it is created if missing)")
+    run_h5 = os.path.join(out_dir, "run.h5")
+    if resume:
+        if overwrite:
+            raise InputError("--resume and --overwrite exclude each other: --resume continues the run in --out, "
+                             "--overwrite starts it again")
+        status = _status_or_error(run_h5)
+        if status is None:
+            left = (" (run.h5.tmp is what a run stopped at once leaves; it holds no checkpoint)"
+                    if os.path.exists(run_h5 + ".tmp") else "")
+            raise InputError(f"--resume: nothing to resume in {out_dir}: it has no run.h5{left}; run without --resume")
+        if status != "interrupted":
+            raise InputError(f"--resume: nothing to resume in {out_dir}: its run.h5 has status '{_short(status)}', not "
+                             f"'interrupted'; pass --overwrite to run it again, or name another --out")
+        return
+    present = [n for n in FINISHED_MARKERS if os.path.exists(os.path.join(out_dir, n))]
+    if present and not overwrite:
+        status = _status_or_error(run_h5)
+        if status == "interrupted":
+            raise InputError(f"--out {out_dir} holds an interrupted run (run.h5, status 'interrupted'); pass --resume to "
+                             f"continue it, or --overwrite to start again")
+        what = f"run.h5 with status '{_short(status)}'" if status is not None else ", ".join(present)
+        raise InputError(f"--out {out_dir} holds a finished run ({what}); pass --overwrite to replace it, or name "
+                         f"another --out")
+    if overwrite:
+        for name in (*outputs, "run.h5.tmp"):
+            path = os.path.join(out_dir, name)
+            if os.path.isfile(path):
+                os.remove(path)
+
+
+def _short(text: str, n: int = 80) -> str:
+    return text if len(text) <= n else text[: n - 3] + "..."
+
+
+def _status_or_error(path):
+    try:
+        return read_status(path)
+    except OSError as e:
+        raise InputError(f"{path}: cannot be read ({e}); pass --overwrite to replace it") from None
+
+
+def read_status(path) -> str | None:
+    """The status attribute of a run.h5 (None: no such file); raises OSError when it cannot be read."""
+    if not os.path.exists(path):
+        return None
+    with h5py.File(path, "r") as f:
+        s = f.attrs.get("status", "")
+        return s.decode() if isinstance(s, bytes) else str(s)
+
+
+def read_checkpoint(path) -> dict:
+    """What an interrupted run.h5 keeps to continue: {"state": {leaf: array}, "attrs": {...}, "measures":
+    {name: array}, "extra": {name: array}, "inputs": {...}, "frames": int, "status": str}.
+
+    Raises ``KeyError`` when the file has no checkpoint (a finished or failed run)."""
+    with h5py.File(path, "r") as f:
+        if "checkpoint" not in f:
+            raise KeyError("checkpoint")
+        g = f["checkpoint"]
+        out = {"status": str(f.attrs.get("status", "")), "attrs": dict(g.attrs), "state": {}, "extra": {}, "measures": {}}
+        g["state"].visititems(lambda name, obj: out["state"].__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+        if "extra" in g:
+            g["extra"].visititems(lambda name, obj: out["extra"].__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+        if "steps" in f:
+            out["measures"] = {k: v[()] for k, v in f["steps"].items() if isinstance(v, h5py.Dataset)}
+        out["inputs"] = json.loads(str(g.attrs.get("inputs", "{}")))
+        out["frames"] = int(g.attrs["frames"])
+        out["scene"] = str(f.attrs.get("scene", ""))
+    return out
+
+
+def differing_inputs(saved: dict, now: dict, derived=("time step",)) -> list:
+    """The names of the inputs (``{name: text}``) that differ between an interrupted run and a resume; a
+    ``derived`` one (the time step, chosen from the others) is named only when nothing else differs."""
+    names = [k for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+    primary = [k for k in names if k not in derived]
+    out = []
+    for k in primary or names:
+        a, b = saved.get(k), now.get(k)
+        if k in ("precision", "time step") and a is not None and b is not None:
+            out.append(f"{k} ({a} in the run, {b} now)")
+        else:
+            out.append(k)
+    return out
+
+
+def digest(*arrays) -> str:
+    """A short hash of arrays (their bytes, dtypes and shapes): which specimen a run used."""
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(np.asarray(a))
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
 
 
 def write_xdmf(h5_path: str, xdmf_path: str):

@@ -44,7 +44,6 @@ import csv
 import dataclasses
 import json
 import os
-import time
 import warnings
 from typing import Any, NamedTuple
 
@@ -58,7 +57,7 @@ from bpmjax.core.errors import InputError
 from bpmjax.core.model import BREAKAGE_MODES
 from bpmjax.host import runner
 from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
-from bpmjax.io.output import RunWriter
+from bpmjax.io.output import RunWriter, differing_inputs, digest, read_checkpoint
 from bpmjax.io.scene import SCHEMA
 from bpmjax.packing.specimen import pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION, labelled, ucs_metrics
@@ -549,14 +548,42 @@ def stop_index(curve: dict, stop_fraction: float) -> int:
     return max(int(stop[0]), 2) if len(stop) else len(sig) - 1
 
 
+def config_inputs(cfg: UCSConfig) -> dict:
+    """The part of :func:`resume_inputs` a config gives before anything is built: the config (without its
+    precision and specimen file, named apart) and the precision."""
+    return {"config": config_toml(cfg, {"simulation": {"precision": None}, "specimen": {"file": None}}),
+            "precision": cfg["simulation"]["precision"]}
+
+
+def resume_inputs(setup: UCSSetup) -> dict:
+    """What a resumed run must share with the interrupted one ({name: text}): the config (its precision and
+    specimen file named apart), the specimen (a hash of its spheres and beams), the precision, the time step."""
+    topo = setup.model.topology
+    return {
+        **config_inputs(setup.config),
+        "specimen": digest(np.asarray(setup.state.position, np.float32), np.asarray(topo.radius, np.float32),
+                           topo.beam_i, topo.beam_j),
+        "time step": repr(float(setup.params.dt)),
+    }
+
+
 def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False, write_h5: bool = True,
-            quasi_static: str = "warn") -> UCSResult:
+            quasi_static: str = "warn", *, resume: bool = False, interrupt=None, resume_command: str | None = None,
+            max_call_steps: int | None = None) -> UCSResult:
     """Load the specimen to the stop criterion; write outputs when ``out_dir`` is given.
 
     The quasi-static check (``summary["quasi_static"]``: error <= QS_WARN; ``summary["status"]``
     says why not) acts by ``quasi_static``: "warn" (default, a ``UserWarning``), "raise"
     (``QuasiStaticError`` after the outputs are written, as the ``bpmjax ucs`` command does)
     or "ignore" (deliberately fast runs, e.g. calibration).
+
+    ``interrupt``: ``"signals"`` (SIGINT / SIGTERM stop the run, as the command does) or
+    ``interrupt(steps_done) -> bool``.  An interrupted run with an ``out_dir`` keeps its work:
+    run.h5 with status "interrupted" and the checkpoint that continues it (the curve points so
+    far included), curve.csv of the points so far; then ``runner.Interrupted`` is raised.
+    ``resume=True`` continues the interrupted run in ``out_dir`` (its inputs, :func:`resume_inputs`,
+    must match: ``InputError`` names those that differ) to the outputs of an uninterrupted run.
+    ``max_call_steps``: the most steps per jitted call (default ``runner.call_steps``).
     """
     if quasi_static not in ("warn", "raise", "ignore"):
         raise ValueError(f'quasi_static must be "warn", "raise" or "ignore", got {quasi_static!r}')
@@ -569,80 +596,128 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     points = []
     peak = [0.0, 0.0]  # stress, strain
     writer = None
-    if out_dir is not None and write_h5:
-
+    checkpoint = None
+    keep = out_dir is not None and write_h5
+    inputs = resume_inputs(setup) if keep else None
+    if resume:
+        if not keep:
+            raise ValueError("resume=True needs out_dir (and write_h5): the checkpoint is DIR/run.h5")
+        path = os.path.join(out_dir, "run.h5")
+        try:
+            saved = read_checkpoint(path)
+        except (KeyError, OSError):
+            raise InputError(f"{path}: nothing to resume: it holds no checkpoint of an interrupted run") from None
+        differ = differing_inputs(saved["inputs"], inputs)
+        if differ:
+            raise InputError(f"{path}: cannot resume: the {', '.join(differ)} differ from the interrupted run's; rerun "
+                             f"with the config and specimen it was started with, or pass --overwrite instead of "
+                             f"--resume to start again")
+        try:
+            checkpoint = runner.Checkpoint.from_arrays(setup.state, saved["state"], saved["attrs"], saved["measures"])
+            columns = [np.asarray(saved["extra"][f"curve/{f}"], np.float64) for f in CurvePoint._fields]
+        except (ValueError, KeyError) as e:
+            raise InputError(f"{path}: cannot resume: {e}; pass --overwrite instead of --resume to start again") from None
+        points = [CurvePoint(*row) for row in zip(*columns)]
+        writer = RunWriter.reopen(out_dir, setup.model, wall_names=["bottom", "top"])
+    elif keep:
         writer = RunWriter(out_dir, setup.model, cfg.text or config_toml(cfg), wall_names=["bottom", "top"])
 
     def on_frame(s, meas):
-        if meas is not None:
-            points.append(curve_point(setup, setup.params, meas, s, xp=np))
-        if writer is not None and int(s.step) % out_every == 0:
-            e = {k: float(v) for k, v in energies(setup.model, setup.params, s).items()}
-            e["contact"] = float(meas.contact_energy[-1]) if meas is not None else 0.0
-            writer.append(s, e)
+        e = {k: float(v) for k, v in energies(setup.model, setup.params, s).items()}
+        e["contact"] = float(meas.contact_energy[-1]) if meas is not None else 0.0
+        writer.append(s, e)
 
     def stress(p):
         return 0.5 * (p.stress_top + p.stress_bottom) / 1e6
 
-    def on_chunk(s, meas):
-        sig, eps = stress(points[-1]), points[-1].strain
+    def track_peak(p):
+        sig = stress(p)
         if sig > peak[0]:
-            peak[:] = [sig, eps]
+            peak[:] = [sig, p.strain]
+        return sig
+
+    for p in points:  # a resumed run: the peak so far, as the run tracked it
+        track_peak(p)
+
+    def on_chunk(s, meas):
+        points.append(curve_point(setup, setup.params, meas, s, xp=np))
+        sig, eps = track_peak(points[-1]), points[-1].strain
         return f"strain={eps * 100:.3f}% stress={sig:.2f} MPa peak={peak[0]:.2f} MPa broken={int(points[-1].broken)}"
 
-    def stop(s, meas):
+    def until(s, meas):
         p = points[-1]
         return p.strain > peak[1] and bool(softened(stress(p), p.broken, peak[0], ld["stop_fraction"]))
 
-    t0 = time.perf_counter()
-    try:
-        res = runner.run(setup.model, setup.params, setup.state, max_steps, every, on_frame=on_frame,
-                         on_chunk=on_chunk, until=stop, progress=progress, keep_frames=False, description="ucs",
-                         critical_time_step=setup.critical_time_step["critical"])
-    except runner.SimulationError as err:
-        if writer is not None:
-            writer.close(err.result.measures, status=f"failed: {err}")
-        raise
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
-    wall = time.perf_counter() - t0
-    curve = curve_columns(CurvePoint(*(np.asarray(v, np.float64) for v in zip(*points))))
-    summary = summarize(setup, curve, res.steps, wall)
-    qs = summary["quasi_static_error"]
-    summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
-    message = None
-    if not summary["quasi_static"]:
-        message = (
-            f"UCS: top and bottom platen stresses differ by {qs * 100:.1f} % before the peak "
-            f"(limit {QS_WARN * 100:.0f} %): the loading speed {setup.speed:g} m/s is too fast for a quasi-static test; "
-            f"lower [platens] speed"
-        )
-        summary["status"] = f"not quasi-static: {message}"
-    else:
-        summary["status"] = "complete"
-    if message is not None and quasi_static == "warn":
-        warnings.warn(message, stacklevel=2)
-    result = UCSResult(curve, summary, setup, res.state, res.steps, wall)
-    if out_dir is not None:
-        if writer is not None:
-            writer.close(res.measures, status=summary["status"], extra_attrs={"dt": dt})
-        write_outputs(result, out_dir)
+    def curve_so_far():
+        if not points:
+            return {k: np.zeros(0) for k in CURVE_COLUMNS}
+        return curve_columns(CurvePoint(*(np.asarray(v, np.float64) for v in zip(*points))))
+
+    with runner.interrupt_context(interrupt) as stop:  # open until the outputs are written
+        try:
+            res = runner.run(setup.model, setup.params, setup.state, max_steps, every,
+                             on_frame=on_frame if writer is not None else None, on_chunk=on_chunk, until=until,
+                             progress=progress, keep_frames=False, description="ucs",
+                             critical_time_step=setup.critical_time_step["critical"], frame_every=out_every,
+                             interrupt=stop, resume=checkpoint, max_call_steps=max_call_steps)
+        except runner.SimulationError as err:
+            if writer is not None:
+                writer.close(err.result.measures, status=f"failed: {err}")
+            raise
+        except BaseException:
+            if writer is not None:
+                writer.abort()
+            raise
+        if res.interrupted:
+            if writer is not None:
+                extra = {f"curve/{f}": np.asarray([getattr(p, f) for p in points], np.float64) for f in CurvePoint._fields}
+                writer.close(res.measures, status="interrupted", extra_attrs={"dt": dt}, checkpoint=res.checkpoint(),
+                             inputs=inputs, extra=extra, resume_command=resume_command)
+            if out_dir is not None:
+                write_curve(curve_so_far(), out_dir)
+            raise runner.Interrupted(f"interrupted at step {res.steps} of {max_steps}",
+                                     writer.path if writer is not None else None, res.steps, max_steps,
+                                     writer.frames if writer is not None else 0)
+        wall = res.wall_seconds
+        curve = curve_so_far()
+        summary = summarize(setup, curve, res.steps, wall)
+        qs = summary["quasi_static_error"]
+        summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
+        message = None
+        if not summary["quasi_static"]:
+            message = (
+                f"UCS: top and bottom platen stresses differ by {qs * 100:.1f} % before the peak "
+                f"(limit {QS_WARN * 100:.0f} %): the loading speed {setup.speed:g} m/s is too fast for a quasi-static test; "
+                f"lower [platens] speed"
+            )
+            summary["status"] = f"not quasi-static: {message}"
+        else:
+            summary["status"] = "complete"
+        if message is not None and quasi_static == "warn":
+            warnings.warn(message, stacklevel=2)
+        result = UCSResult(curve, summary, setup, res.state, res.steps, wall)
+        if out_dir is not None:
+            if writer is not None:
+                writer.close(res.measures, status=summary["status"], extra_attrs={"dt": dt})
+            write_outputs(result, out_dir)
     if message is not None and quasi_static == "raise":
         raise QuasiStaticError(message, result)
     return result
 
 
-
-def write_outputs(result: UCSResult, out_dir: str):
-    """curve.csv, summary.json, curve.png and cracks.png."""
+def write_curve(curve: dict, out_dir: str):
+    """curve.csv (CURVE_COLUMNS, one row per curve point)."""
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "curve.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(CURVE_COLUMNS)
-        for row in zip(*(result.curve[k] for k in CURVE_COLUMNS)):
+        for row in zip(*(curve[k] for k in CURVE_COLUMNS)):
             w.writerow([f"{v:.9g}" for v in row])
+
+
+def write_outputs(result: UCSResult, out_dir: str):
+    """curve.csv, summary.json, curve.png and cracks.png."""
+    write_curve(result.curve, out_dir)
     with open(os.path.join(out_dir, "summary.json"), "w") as fh:
         json.dump(result.summary, fh, indent=2, default=float)
     try:
