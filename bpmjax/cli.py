@@ -9,13 +9,14 @@ status "interrupted", and print the command that resumes it).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
 import time
 
 import numpy as np
+
+from bpmjax.io.jsonfile import write_json
 
 
 def _enable_x64():
@@ -26,7 +27,10 @@ def _enable_x64():
     """
     import jax
 
+    from bpmjax.host import cache
+
     jax.config.update("jax_enable_x64", True)
+    cache.enable()  # compiled programs kept on disk: a rerun or a resume does not compile them again
 
 
 RUN_OUTPUTS = ("run.h5", "run.xdmf", "summary.json")
@@ -113,10 +117,10 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True, *, resume: b
         except SimulationError as err:
             # keep what was run: the frames written so far, the per-step measures up to the last sound call
             writer.close(err.result.measures, status=f"failed: {err}", extra_attrs={"dt": info["dt"]})
-            with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-                json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": err.result.steps,
-                           "dt_s": info["dt"], "status": f"failed: {err}", "failed_step": err.step,
-                           "failed_quantity": err.quantity, "broken_beams": broken_beams(err.result.state)}, fh, indent=2)
+            write_json(os.path.join(out_dir, "summary.json"),
+                       {"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": err.result.steps,
+                        "dt_s": info["dt"], "status": f"failed: {err}", "failed_step": err.step,
+                        "failed_quantity": err.quantity, "broken_beams": broken_beams(err.result.state)})
             raise
         except BaseException:
             writer.abort()
@@ -124,11 +128,11 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True, *, resume: b
         if result.interrupted:
             writer.close(result.measures, status="interrupted", extra_attrs={"dt": info["dt"]},
                          checkpoint=result.checkpoint(), inputs=inputs, resume_command=resume_command)
-            with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-                json.dump({"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": result.steps,
-                           "dt_s": info["dt"], "final_time_s": float(result.state.time),
-                           "broken_beams": broken_beams(result.state), "wall_seconds": result.wall_seconds,
-                           "status": "interrupted"}, fh, indent=2)
+            write_json(os.path.join(out_dir, "summary.json"),
+                       {"n_particles": model.spec.n_particles, "n_beams": model.spec.n_beams, "steps": result.steps,
+                        "dt_s": info["dt"], "final_time_s": float(result.state.time),
+                        "broken_beams": broken_beams(result.state), "wall_seconds": result.wall_seconds,
+                        "status": "interrupted"})
             raise runner.Interrupted(f"interrupted at step {result.steps} of {steps}", writer.path, result.steps, steps,
                                      writer.frames)
         writer.close(result.measures, status=status, extra_attrs={"dt": info["dt"]})
@@ -143,8 +147,7 @@ def run_scene(scene_path: str, out_dir: str, progress: bool = True, *, resume: b
         "wall_seconds": time.perf_counter() - t0 + (checkpoint.wall_seconds if checkpoint is not None else 0.0),
         "status": status,
     }
-    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-        json.dump(summary, fh, indent=2)
+    write_json(os.path.join(out_dir, "summary.json"), summary)  # strict JSON: an undefined figure is null
     print(f"wrote {out_dir}/run.h5, run.xdmf, summary.json ({summary['wall_seconds']:.1f} s wall)")
     return summary
 
@@ -271,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
             "[platens] speed (m/s), run until the stress falls below [loading] stop_fraction x peak or the strain "
             "reaches [loading] strain_limit. Writes DIR/curve.csv (stress in MPa, strains as fractions), "
             "summary.json (UCS in MPa, E in GPa, Poisson's ratio, quasi-static error), curve.png, cracks.png, "
-            "run.h5 and run.xdmf. With no options: the shipped default (979 spheres, 20 mm x 40 mm, a few minutes)."
+            "run.h5 and run.xdmf. With no options: the shipped default (979 spheres, 20 mm x 40 mm, about 2 minutes on 2 CPU cores)."
         ),
     )
     u.add_argument("--config", help="UCS config (TOML); every key optional, see docs/ucs.md")
@@ -312,28 +315,34 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
-    try:
-        _enable_x64()
-        return int(args.func(args) or 0)
-    except (InputError, *USER_OS_ERRORS) as e:  # the user's input: one line, no traceback
-        print(f"bpmjax: error: {user_error_text(e)}", file=sys.stderr)
-        return EXIT_INPUT
-    except SimulationError as e:
-        print(f"bpmjax: run stopped: {e}; the frames written so far are in the output directory (status 'failed')", file=sys.stderr)
-        return EXIT_SIMULATION
-    except KeyboardInterrupt as e:
-        from bpmjax.host.runner import Interrupted
+    from bpmjax.host.watchdog import Watchdog
 
-        if isinstance(e, Interrupted):  # SIGINT / SIGTERM during a run: its work is kept
-            total = f" of {e.total}" if e.total is not None else ""
-            print(f"bpmjax: interrupted at step {e.steps}{total}: kept {e.path} (status 'interrupted': {e.frames} frames, "
-                  f"the per-step measures, the state to continue); resume with: {resume_command(args.argv)}",
+    # a signal during a build or a compilation (no run in progress to stop gracefully) ends the command
+    # within seconds too; during a run the runner's own handler stops it at the next call and keeps the work
+    with Watchdog("bpmjax", kept="it was building or compiling (no step run since it started): start it again"):
+        try:
+            _enable_x64()
+            return int(args.func(args) or 0)
+        except (InputError, *USER_OS_ERRORS) as e:  # the user's input: one line, no traceback
+            print(f"bpmjax: error: {user_error_text(e)}", file=sys.stderr)
+            return EXIT_INPUT
+        except SimulationError as e:
+            print(f"bpmjax: run stopped: {e}; the frames written so far are in the output directory (status 'failed')",
                   file=sys.stderr)
-        else:
-            print("bpmjax: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception:  # anything else is a bug in bpmjax
-        return report_internal_error("bpmjax")
+            return EXIT_SIMULATION
+        except KeyboardInterrupt as e:
+            from bpmjax.host.runner import Interrupted
+
+            if isinstance(e, Interrupted):  # SIGINT / SIGTERM during a run: its work is kept
+                total = f" of {e.total}" if e.total is not None else ""
+                print(f"bpmjax: interrupted at step {e.steps}{total}: kept {e.path} (status 'interrupted': {e.frames} "
+                      f"frames, the per-step measures, the state to continue); resume with: {resume_command(args.argv)}",
+                      file=sys.stderr)
+            else:
+                print("bpmjax: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        except Exception:  # anything else is a bug in bpmjax
+            return report_internal_error("bpmjax")
 
 
 if __name__ == "__main__":

@@ -208,7 +208,10 @@ def test_the_command_line_always_enables_x64(tmp_path, monkeypatch, capsys):
 
     monkeypatch.setattr(scene_module, "parse_scene", parse)
     assert main(["run", "x.toml", "--out", str(tmp_path)]) == 2
-    assert calls and all(c == ("jax_enable_x64", True) for c in calls)
+    assert ("jax_enable_x64", True) in calls
+    # besides x64, only the persistent compilation cache (bpmjax.host.cache), never the platform or precision
+    assert {k for k, _ in calls} <= {"jax_enable_x64", "jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                                     "jax_compilation_cache_max_size"}
 
 
 def test_calibrate_bad_input_and_internal_error(tmp_path, capsys, monkeypatch):

@@ -57,6 +57,7 @@ from bpmjax.core.errors import InputError
 from bpmjax.core.model import BREAKAGE_MODES
 from bpmjax.host import runner
 from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
+from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import RunWriter, differing_inputs, digest, read_checkpoint
 from bpmjax.io.scene import SCHEMA
 from bpmjax.packing.specimen import pack, read_specimen
@@ -718,8 +719,7 @@ def write_curve(curve: dict, out_dir: str):
 def write_outputs(result: UCSResult, out_dir: str):
     """curve.csv, summary.json, curve.png and cracks.png."""
     write_curve(result.curve, out_dir)
-    with open(os.path.join(out_dir, "summary.json"), "w") as fh:
-        json.dump(result.summary, fh, indent=2, default=float)
+    write_json(os.path.join(out_dir, "summary.json"), result.summary)  # strict JSON: an undefined figure is null
     try:
         plot_curve(result, os.path.join(out_dir, "curve.png"))
         plot_cracks(result, os.path.join(out_dir, "cracks.png"))
