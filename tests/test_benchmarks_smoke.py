@@ -39,6 +39,7 @@ SLOW = {
     "bench_terms": "compiles each optional term three ways (94 s tiny)",
     "bench_ucs": "UCS runs at several speeds and time steps (71 s tiny)",
     "bench_contacts": "compiles contact steps for several pair counts (87 s tiny beside another test file)",
+    "bench_poisson_reach": "builds and runs an elastic UCS set-up (the UCS path is covered by test_ucs)",
 }
 # measured tiny wall times, two at a time, load average ~5 on the 2-core machine: calibrate 472 s,
 # contact_stage 326 s, gradient 115 s, lammps 54 s, scaling 58 s, speed_error 118 s (slow);

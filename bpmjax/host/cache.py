@@ -6,8 +6,8 @@ resumed fit or a rerun compiles the same programs again.  JAX keeps compiled pro
 ``jax_compilation_cache_dir`` is set; the command lines (never the library: it does not change JAX's
 global settings) set it with :func:`enable`.
 
-Where: ``BPMJAX_CACHE_DIR`` (``off`` disables it), else a folder that ``JAX_COMPILATION_CACHE_DIR``
-already names, else ``$XDG_CACHE_HOME/bpmjax/xla`` (``~/.cache/bpmjax/xla``).  Its size is capped at
+Where: a cache JAX already has (set by the caller or by ``JAX_COMPILATION_CACHE_DIR``: kept with its
+own settings), else ``BPMJAX_CACHE_DIR`` (``off`` disables it), else ``$XDG_CACHE_HOME/bpmjax/xla`` (``~/.cache/bpmjax/xla``).  Its size is capped at
 ``CACHE_MAX_BYTES`` (least recently used programs are dropped), which makes JAX lock the folder with
 ``filelock`` while it reads or writes: two commands can share it.
 """
@@ -37,6 +37,9 @@ def enable(path: str | None = None) -> str | None:
 
     A folder that cannot be made (read-only home, say) leaves the cache off: a cache is never a reason
     for a command to fail."""
+    configured = jax.config.jax_compilation_cache_dir
+    if path is None and configured:
+        return configured  # chosen already (by the caller, a test session or JAX_COMPILATION_CACHE_DIR): kept as it is
     path = default_dir() if path is None else path
     if path is None:
         return None
