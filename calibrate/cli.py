@@ -84,6 +84,13 @@ def _cmd_sweep(args) -> int:
 
     from .sweep import read_sweep_file, run_sweep_file
 
+    import os
+
+    if args.resume and not os.path.exists(os.path.join(args.out, "sweep.h5")):
+        raise SceneError(f"--resume: nothing to resume in {args.out}: it has no sweep.h5; run without --resume")
+    if args.resume and args.overwrite:
+        raise SceneError("--resume and --overwrite exclude each other: --resume continues the sweep in --out, "
+                         "--overwrite discards it")
     sf = read_sweep_file(args.config)
     cfg = load_config(sf.options["config"] or DEFAULT_CONFIG)  # its errors name the config file
     if any(r.name == "weibull_modulus" for r in sf.ranges) and cfg["beams"]["weibull_modulus"] is None:
@@ -186,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--config", default=DEFAULT_SWEEP, help="sweep file (TOML; default: the shipped calibrate/data/sweep.toml)")
     w.add_argument("--out", required=True, help="output directory (an existing sweep.h5 of the same sweep is resumed)")
     w.add_argument("--overwrite", action="store_true", help="discard an existing sweep.h5 of another sweep file")
+    w.add_argument("--resume", action="store_true",
+                   help="continue the interrupted sweep in DIR (what rerunning the command does; with --resume a DIR "
+                   "without sweep.h5 is refused instead of starting a new sweep)")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
     r = sub.add_parser("rocks", help="list the shipped rocks and their figures")

@@ -285,3 +285,11 @@ def test_numbers_a_run_cannot_step_are_refused_in_one_line(tmp_path, capfd, edit
     assert words in line and str(scene) in line
     assert "DLASCL" not in captured.out + captured.err and "Warning" not in captured.err
     assert not (out / "run.h5").exists() and not (out / "run.h5.tmp").exists()
+
+
+def test_sweep_resume_without_a_sweep_is_refused(tmp_path, capsys):
+    from calibrate.cli import main
+
+    assert main(["sweep", "--resume", "--out", str(tmp_path / "none")]) == 2
+    line = _one_line(capsys.readouterr().err, "bpmjax-calibrate: error: ")
+    assert "nothing to resume" in line and not (tmp_path / "none").exists()
