@@ -9,7 +9,8 @@ what is wrong and how to fix it (``TargetError``):
   bulging specimen has negative lateral strain).  Lines starting with ``#`` are comments; other
   columns are ignored, so a simulated ``curve.csv`` reads as well.
 * **summary targets** (``read_targets``, ``rock_targets``, ``targets_from_curve``): E (GPa),
-  Poisson's ratio, UCS (MPa) and peak strain (fraction), each optional, with a relative tolerance
+  Poisson's ratio, UCS (MPa), peak strain (fraction) and the Brazilian tensile strength ``bts_mpa``
+  (MPa, the ``bts_mpa`` of a ``bpmjax brazilian`` summary), each optional, with a relative tolerance
   and a weight per metric.
 
 Metrics of a curve are always computed by ``bpmjax.metrics.ucs_metrics``, the same code that runs on
@@ -63,8 +64,8 @@ MAX_STRAIN = 0.2  # a larger strain (as a fraction) is taken as a unit mistake (
 MAX_STRESS_MPA = 1e4  # a larger stress is taken as a unit mistake (Pa)
 LATERAL_RATIO = 5.0  # lateral strain this many times the largest axial strain is taken as percent
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
-UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction"}
+METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa")
+UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction", "bts_mpa": "MPa"}
 YOUNG_KINDS = ("tangent", "secant")
 
 # CSV column names
@@ -350,8 +351,8 @@ def _check_value(metric: str, v, where: str) -> float:
         raise TargetError(f"{where}: Poisson's ratio {v:g} is outside (0, 0.5); give nu as a plain ratio, e.g. 0.25")
     if metric == "young_gpa" and v > 1e3:
         raise TargetError(f"{where}: {v:g} GPa looks like MPa: divide by 1000 (young_gpa is in GPa)")
-    if metric == "ucs_mpa" and v > MAX_STRESS_MPA:
-        raise TargetError(f"{where}: {v:g} MPa looks like Pa: divide by 1e6 (ucs_mpa is in MPa)")
+    if metric in ("ucs_mpa", "bts_mpa") and v > MAX_STRESS_MPA:
+        raise TargetError(f"{where}: {v:g} MPa looks like Pa: divide by 1e6 ({metric} is in MPa)")
     if metric == "peak_strain" and v > MAX_STRAIN:
         raise TargetError(f"{where}: {v:g} looks like percent: divide by 100 (peak_strain is a fraction)")
     return v
@@ -389,6 +390,8 @@ class SummaryTargets:
 
     young_gpa: Young's modulus, GPa (``young_kind``: "tangent" at 50 % of peak, or "secant" 0–50 %).
     poisson: Poisson's ratio (0 < nu < 0.5).  ucs_mpa: peak stress, MPa.  peak_strain: fraction.
+    bts_mpa: Brazilian tensile strength 2 P_max / (pi D t), MPa (``bpmjax brazilian``; the UCS fit does not
+    fit it).
     weight / tolerance: per metric (keys from ``METRICS``); filled with DEFAULT_WEIGHT / DEFAULT_TOLERANCE
     for each given metric.  tolerance is relative (0.03 = within 3 %).  spread: published +/- scatter of
     a metric, in its own unit, where known.  source: where the figures come from.
@@ -398,6 +401,7 @@ class SummaryTargets:
     poisson: float | None = None
     ucs_mpa: float | None = None
     peak_strain: float | None = None
+    bts_mpa: float | None = None
     weight: dict[str, float] = field(default_factory=dict)
     tolerance: dict[str, float] = field(default_factory=dict)
     spread: dict[str, float] = field(default_factory=dict)
@@ -564,9 +568,20 @@ class Rock:
     source: str
     young_kind: str = "tangent"
     notes: tuple[str, ...] = ()
+    bts_mpa: float | None = None  # Brazilian tensile strength, MPa (None: not in the table)
+    bts_source: str | None = None  # where bts_mpa comes from (None: ``source``)
+
+    def line(self) -> str:
+        """One line of ``bpmjax-calibrate rocks``: name, UCS, E, Poisson's ratio, BTS where known, sources."""
+        nu = "n/a" if self.poisson is None else f"{self.poisson:g}"
+        text = f"{self.name:<24} UCS {self.ucs_mpa:g} MPa, E {self.young_gpa:g} GPa, Poisson {nu}"
+        if self.bts_mpa is None:
+            return f"{text}  ({self.source})"
+        return f"{text}, BTS {self.bts_mpa:g} MPa  ({self.source}; BTS: {self.bts_source or self.source})"
 
 
-_ROCK_KEYS = ("title", "specimens", "specimen", "strain_rate", "source", "young_kind", "notes", "targets")
+_ROCK_KEYS = ("title", "specimens", "specimen", "strain_rate", "source", "young_kind", "notes", "targets",
+              "bts_source")
 
 
 def _load_rocks() -> Mapping[str, Rock]:
@@ -591,7 +606,7 @@ def _load_rocks() -> Mapping[str, Rock]:
             young_gpa=kw["young_gpa"], young_spread_gpa=sp.get("young_gpa"), poisson=kw["poisson"],
             poisson_spread=sp.get("poisson"), specimens=r.get("specimens"), specimen=r["specimen"],
             strain_rate=r["strain_rate"], source=r["source"], young_kind=r.get("young_kind", "tangent"),
-            notes=tuple(r.get("notes", ())),
+            notes=tuple(r.get("notes", ())), bts_mpa=kw.get("bts_mpa"), bts_source=r.get("bts_source"),
         )
     return types.MappingProxyType(rocks)
 
@@ -604,8 +619,10 @@ def list_rocks() -> list[str]:
     return list(ROCKS)
 
 
-def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: float = DEFAULT_WEIGHT) -> SummaryTargets:
-    """Summary targets (E, nu, UCS) of a shipped rock.
+def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: float = DEFAULT_WEIGHT,
+                 bts: bool = False) -> SummaryTargets:
+    """Summary targets (E, nu, UCS) of a shipped rock; with ``bts`` its Brazilian tensile strength too
+    (where the table has one: a target of the Brazilian test, ``bpmjax brazilian``, not of the UCS fit).
 
     tolerance: one relative tolerance for every metric, or "spread" for each metric's published
     relative scatter (DEFAULT_TOLERANCE where none is published).
@@ -617,14 +634,19 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
     spread = {m: s for m, s in (("ucs_mpa", r.ucs_spread_mpa), ("young_gpa", r.young_spread_gpa),
                                 ("poisson", r.poisson_spread)) if s is not None}
     values = {"ucs_mpa": r.ucs_mpa, "young_gpa": r.young_gpa, "poisson": r.poisson}
+    if bts and r.bts_mpa is not None:
+        values["bts_mpa"] = r.bts_mpa
     if tolerance == "spread":
         tol = {m: spread[m] / v if m in spread else DEFAULT_TOLERANCE for m, v in values.items()}
     elif isinstance(tolerance, str):
         raise TargetError(f"rock_targets: tolerance must be a number or 'spread', got {tolerance!r}")
     else:
         tol = dict.fromkeys(values, tolerance)
+    source = f"{r.title}: {r.source}"
+    if "bts_mpa" in values and r.bts_source:
+        source += f"; BTS: {r.bts_source}"
     return SummaryTargets(**values, weight=dict.fromkeys(values, weight), tolerance=tol, spread=spread,
-                          source=f"{r.title}: {r.source}", young_kind=r.young_kind, warnings=r.notes)
+                          source=source, young_kind=r.young_kind, warnings=r.notes)
 
 
 # --------------------------------------------------------------------------------------------------
