@@ -290,13 +290,41 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_options(u)
     u.set_defaults(func=_cmd_ucs)
-    try:
-        from bpmjax.packing.cli import add_parser as add_pack
-    except ImportError:  # packer not installed in this build
-        add_pack = None
-    if add_pack is not None:
-        add_pack(sub)
+    from bpmjax.packing.cli import add_parser as add_pack
+
+    add_pack(sub)
+    # the Brazilian test's options here, its code imported when it runs (``bpmjax --help`` stays fast)
+    b = sub.add_parser(
+        "brazilian",
+        help="Brazilian (splitting) tensile test of a bonded disc",
+        description=(
+            "Brazilian tensile test: a bonded disc (axis horizontal) between two rigid flat platens, the top one driven "
+            "down at [platens] speed (m/s), run until the load falls below [loading] stop_fraction x peak after beams "
+            "have broken. BTS = 2 P_max / (pi D t). Writes DIR/curve.csv (travel in mm, forces in kN, stress in MPa), "
+            "summary.json (bts_mpa in MPa, peak_force_kn, quasi-static error), curve.png, cracks.png, run.h5 and "
+            "run.xdmf. With no options: a 20 mm x 10 mm disc of 244 spheres (about a minute on 2 cores)."
+        ),
+    )
+    b.add_argument("--config", help="Brazilian config (TOML); every key optional, see docs/brazilian.md")
+    b.add_argument("--specimen", help="specimen HDF5 from 'bpmjax pack --shape cylinder' (axis along z; the test "
+                                      "turns it so that the axis is horizontal); default: packed from [specimen]")
+    b.add_argument("--paper", action="store_true", help="a 50 mm x 25 mm disc with the UCS --paper sphere sizes "
+                                                        "(5,445 spheres with refilling: hours on 2 cores)")
+    b.add_argument("--out", required=True, help="output directory")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--allow-dynamic", action="store_true",
+                   help="accept a run that fails the quasi-static check (platen forces differ by more than 5 %% before "
+                        "the peak): warn instead of exiting with code 4")
+    b.add_argument("--overwrite", action="store_true",
+                   help="replace the finished test in --out (a folder with run.h5 or summary.json is refused otherwise)")
+    b.set_defaults(func=_cmd_brazilian)
     return parser
+
+
+def _cmd_brazilian(args) -> int:
+    from bpmjax.scenes.brazilian import run_command
+
+    return run_command(args)
 
 
 def main(argv=None) -> int:

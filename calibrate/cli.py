@@ -65,7 +65,8 @@ def _cmd_fit(args) -> int:
         if m["target"] is None:
             continue
         err = "" if m["relative_error"] is None else f"{m['relative_error'] * 100:8.2f}"
-        print(f"{k:<12} {m['target']:>10.4g} {m['achieved']:>10.4g} {err}  {m.get('status', '')}")
+        achieved = "-" if m["achieved"] is None else f"{m['achieved']:.4g}"
+        print(f"{k:<12} {m['target']:>10.4g} {achieved:>10} {err}  {m.get('status', '')}")
     print(f"{summary['iterations']} iterations, {summary['simulations']} simulations, "
           f"{summary['forward_equivalents']} forward-run equivalents, {summary['wall_seconds']:.0f} s, "
           f"best of {len(summary['checks'])} hard checks: {summary['best_check']}")
@@ -206,9 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
 def _cmd_rocks(args) -> int:
     from .targets import ROCKS
 
-    for name, rock in ROCKS.items():
-        nu = "n/a" if rock.poisson is None else f"{rock.poisson:g}"
-        print(f"{name:<24} UCS {rock.ucs_mpa:g} MPa, E {rock.young_gpa:g} GPa, Poisson {nu}  ({rock.source})")
+    for rock in ROCKS.values():
+        print(rock.line())
     return 0
 
 

@@ -70,6 +70,7 @@ from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
 from .targets import TargetError
 
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
+NOT_FITTED = ("bts_mpa",)  # targets a fit accepts but cannot run the test of yet
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
@@ -312,6 +313,12 @@ class Fitter:
         if self.peak_target is None:
             raise TargetError("the targets need a peak strain, or both E and UCS, or a curve")
         self.soft_young, self.young_key = YOUNG_KEYS[t.young_kind]  # the E compared with the target
+        # targets of tests the fit does not run yet (a Brazilian test: ``bpmjax brazilian``) are reported as
+        # not fitted, never judged as met
+        self.not_fitted = [k for k in NOT_FITTED if getattr(t, k, None) is not None]
+        for k in self.not_fitted:
+            log(f"note: target {k} = {getattr(t, k):g} is not fitted: the fit runs UCS tests only "
+                f"(measure it with bpmjax brazilian); it is reported as not fitted")
         self.state = initial_state({k: self._config_value(k) for k in ("youngs_modulus", "strain_threshold",
                                                                       "angle_threshold", "diameter_ratio",
                                                                       "weibull_modulus")})
@@ -951,6 +958,10 @@ class Fitter:
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             metrics[key] = entry
+        for key in self.not_fitted:
+            metrics[key] = {"target": getattr(t, key), "achieved": None, "relative_error": None,
+                            "tolerance": _tolerance(t, key),
+                            "status": "not fitted: the fit runs UCS tests only (bpmjax brazilian measures it)"}
         best = best_check(state.checks)
         missed = [k for k in self._judged(state.reachable) if metrics[k]["status"] != "within tolerance"]
         if not s["quasi_static"]:
@@ -962,6 +973,8 @@ class Fitter:
             status = "converged: every reachable target within tolerance"
             if unreachable:
                 status += f" ({', '.join(unreachable)} unreachable)"
+            if self.not_fitted:
+                status += f" ({', '.join(self.not_fitted)} not fitted)"
         summary = {
             "status": status,
             "metrics": metrics,

@@ -10,6 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
+from bpmjax.cli import main as cli_main
 from bpmjax.scenes import brazilian as bz
 from bpmjax.scenes.ucs import QS_WARN
 from calibrate.targets import METRICS, ROCKS, SummaryTargets, TargetError, read_targets, rock_targets
@@ -49,7 +50,7 @@ def tiny(tmp_path_factory):
     config = root / "tiny.toml"
     config.write_text(TINY)
     out = root / "out"
-    rc = bz.main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"])
+    rc = cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"])
     return {"rc": rc, "out": out, "config": config, "root": root}
 
 
@@ -137,13 +138,13 @@ def test_too_fast_exits_4_with_outputs(tiny, capsys):
     config = tiny["root"] / "fast.toml"
     config.write_text(TINY + "\n[platens]\nspeed = 4.0\n")
     out = tiny["root"] / "fast"
-    assert bz.main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == bz.EXIT_NOT_QUASI_STATIC
+    assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == bz.EXIT_NOT_QUASI_STATIC
     err = capsys.readouterr().err
     assert "too fast" in err and "--allow-dynamic" in err
     s = _strict_json(out / "summary.json")
     assert s["quasi_static"] is False and s["status"].startswith("not quasi-static")
     # a finished test is not overwritten without --overwrite
-    assert bz.main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == 2
+    assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
 
 
@@ -157,7 +158,7 @@ def test_too_fast_exits_4_with_outputs(tiny, capsys):
 def test_bad_config_is_one_line_naming_the_file_and_key(tmp_path, capsys, text, words):
     config = tmp_path / "bad.toml"
     config.write_text(text)
-    assert bz.main(["brazilian", "--config", str(config), "--out", str(tmp_path / "out")]) == 2
+    assert cli_main(["brazilian", "--config", str(config), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and str(config) in err
     for w in words:

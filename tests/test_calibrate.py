@@ -384,3 +384,12 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
         other.run(str(tmp_path / "c"), resume=True, progress=False)
     other.run(str(tmp_path / "b"), progress=False, overwrite=True)
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["metrics"]["young_gpa"]["target"] == 60.0
+
+
+def test_a_target_the_fit_cannot_run_is_reported_not_fitted(specimen, tmp_path):
+    """A Brazilian strength among the targets: the UCS fit cannot judge it, so it says so, never 'met'."""
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=8.8), runs=4)
+    summary, _, _ = f.run(str(tmp_path), progress=False)
+    bts = summary["metrics"]["bts_mpa"]
+    assert bts["target"] == 8.8 and bts["achieved"] is None and bts["status"].startswith("not fitted")
+    assert "bts_mpa not fitted" in summary["status"]

@@ -36,7 +36,6 @@ and run.h5 / run.xdmf through ``bpmjax.io.output.RunWriter`` (docs/brazilian.md)
 """
 from __future__ import annotations
 
-import argparse
 import csv
 import dataclasses
 import os
@@ -50,8 +49,7 @@ import numpy as np
 
 from bpmjax.core import beams
 from bpmjax.core.engine import energies
-from bpmjax.core.errors import (EXIT_INPUT, EXIT_INTERRUPTED, EXIT_SIMULATION, USER_OS_ERRORS, InputError,
-                                SimulationError, report_internal_error, user_error_text)
+from bpmjax.core.errors import InputError
 from bpmjax.core.model import BREAKAGE_MODES
 from bpmjax.host import runner
 from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
@@ -617,35 +615,6 @@ def plot_cracks(result: BrazilianResult, path: str):
 
 
 # ---------------------------------------------------------------- the command
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Register the ``brazilian`` subcommand on an argparse ``subparsers`` object (func=run_command)."""
-    p = subparsers.add_parser(
-        "brazilian",
-        help="Brazilian (splitting) tensile test of a bonded disc",
-        description=(
-            "Brazilian tensile test: a bonded disc (axis horizontal) between two rigid flat platens, the top one driven "
-            "down at [platens] speed (m/s), run until the load falls below [loading] stop_fraction x peak after beams "
-            "have broken. BTS = 2 P_max / (pi D t). Writes DIR/curve.csv (travel in mm, forces in kN, stress in MPa), "
-            "summary.json (bts_mpa in MPa, peak_force_kn, quasi-static error), curve.png, cracks.png, run.h5 and "
-            "run.xdmf. With no options: a 20 mm x 10 mm disc of 244 spheres (about a minute on 2 cores)."
-        ),
-    )
-    p.add_argument("--config", help="Brazilian config (TOML); every key optional, see docs/brazilian.md")
-    p.add_argument("--specimen", help="specimen HDF5 from 'bpmjax pack --shape cylinder' (axis along z; the test "
-                                      "turns it so that the axis is horizontal); default: packed from [specimen]")
-    p.add_argument("--paper", action="store_true", help="a 50 mm x 25 mm disc with the UCS --paper sphere sizes "
-                                                        "(5,445 spheres with refilling: hours on 2 cores)")
-    p.add_argument("--out", required=True, help="output directory")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--allow-dynamic", action="store_true",
-                   help="accept a run that fails the quasi-static check (platen forces differ by more than 5 %% before "
-                        "the peak): warn instead of exiting with code 4")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the finished test in --out (a folder with run.h5 or summary.json is refused otherwise)")
-    p.set_defaults(func=run_command)
-    return p
-
-
 def run_command(args) -> int:
     """``bpmjax brazilian``: 0 done, 4 not quasi-static (outputs written; ``--allow-dynamic`` makes it 0).
 
@@ -678,30 +647,3 @@ def run_command(args) -> int:
               f"accept a dynamic test)", file=sys.stderr)
         return EXIT_NOT_QUASI_STATIC
     return 0
-
-
-def main(argv=None) -> int:
-    """Stand-alone entry, ``python -m bpmjax.scenes.brazilian brazilian ...``, with the exit codes of ``bpmjax``:
-    0 done, 2 bad input, 3 a run stopped by a stability check, 4 not quasi-static, 70 a bug, 130 interrupted."""
-    parser = argparse.ArgumentParser(prog="bpmjax")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        jax.config.update("jax_enable_x64", True)  # the command line's choice, as ``bpmjax`` makes it
-        return int(args.func(args) or 0)
-    except (InputError, *USER_OS_ERRORS) as e:
-        print(f"bpmjax: error: {user_error_text(e)}", file=sys.stderr)
-        return EXIT_INPUT
-    except SimulationError as e:
-        print(f"bpmjax: run stopped: {e}; the frames written so far are in the output directory (status 'failed')",
-              file=sys.stderr)
-        return EXIT_SIMULATION
-    except KeyboardInterrupt:
-        print("bpmjax: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except Exception:  # anything else is a bug in bpmjax
-        return report_internal_error("bpmjax")
-
-
-if __name__ == "__main__":
-    sys.exit(main())
