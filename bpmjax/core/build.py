@@ -254,6 +254,11 @@ def build_model(
     """
     precision = spec_options.get("precision", "float64")
     check_precision(precision)
+    # the rest state (beam lengths and directions) from the positions the model will hold: a float32 model built
+    # from float64 positions started with every beam strained by the rounding of its ends (measured: 1.7e-6 J of
+    # beam energy at rest with beam diameter = length on the 412-sphere calibration specimen, 1e-25 J in float64;
+    # the energy check then stopped the run at step 4)
+    positions = np.asarray(positions, np.float64).astype(np.dtype(precision)).astype(np.float64)
     check_overlaps(positions, radii, min_separation)
     topo = build_topology(positions, radii, beam_pairs, particle_material, groups, seed)
     if n_materials is None:
