@@ -454,6 +454,22 @@ class Fitter:
         checks = [*state.checks, check]
         return state._replace(checks=checks, converged=best_check(checks)["within"])
 
+    def _by_similarity(self, state: FitState, summary: dict, source: str, young_t: float):
+        """The point E_b x young_t / E of a hard run ``summary`` at ``state.values``, added as an unverified check
+        (similarity, exact: every stress scales with E_b, the run takes the same steps and stays as quasi-static;
+        the final check runs it before it can be returned): (next state, the factor, its check), or
+        (state, 1.0, None) when E is met already or not defined."""
+        young = self.achieved(summary, "young_gpa")
+        if not (young_t is not None and math.isfinite(young) and young > 0) or abs(young_t / young - 1.0) <= 1e-6:
+            return state, 1.0, None
+        fix = young_t / young
+        values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
+        predicted = dict(summary)
+        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa"):
+            predicted[k] = summary[k] * fix
+        state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
+        return state, fix, state.checks[-1]
+
     def achieved(self, summary: dict, key: str) -> float:
         """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
         for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
@@ -587,6 +603,12 @@ class Fitter:
                               math.log(s["ucs_mpa"] / ucs_t) if scale_k else 0.0])
                 e_ok = not scale_e or self._within("young_gpa", young, young_t)
                 u_ok = not scale_k or self._within("ucs_mpa", s["ucs_mpa"], ucs_t)
+                if quasi_static and scale_e and not e_ok:
+                    # E off but exactly correctable: E_b x E_t / E gives E = E_t and UCS x the same factor; when
+                    # that meets UCS too, the point is the answer (the final check runs it to verify)
+                    state, _, check = self._by_similarity(state, s, label, young_t)
+                    if check is not None and check["within"]:
+                        break
                 if (e_ok and u_ok) or n + 1 == self.options.scale_runs:
                     break
                 if x_prev is not None:
@@ -787,19 +809,11 @@ class Fitter:
                 state, last_hard = self._hard(state, state.values, source)
                 hard = dict(last_hard.summary)
                 row.update({f"hard_{k}": float(hard[k]) for k in dict.fromkeys((*METRICS, self.young_key))})
-                young = self.achieved(hard, "young_gpa")
-                if young_t is not None and young > 0:
-                    # similarity (exact): the run at E_b x young_t / E gives E = young_t and every stress
-                    # scaled alike; the corrected point is a check of its own (unverified: the final
-                    # check runs it before it can be returned)
-                    fix = young_t / young
-                    if abs(fix - 1.0) > 1e-6:
-                        values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
-                        state = state._replace(e_corr=state.e_corr * fix, values=values)
-                        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa"):
-                            hard[k] *= fix
-                        state = self._add_check(state, values, hard, f"{source}, E_b by similarity", verified=False)
-                        last_hard = None
+                # the similarity-corrected point (E met exactly) is a check of its own, and the iterate moves there
+                state, fix, check = self._by_similarity(state, hard, source, young_t)
+                if check is not None:
+                    state = state._replace(e_corr=state.e_corr * fix, values=dict(check["values"]))
+                    last_hard = None
             history.append(row)
             state = state._replace(history=list(history))
             if save is not None:

@@ -346,7 +346,12 @@ def test_a_fit_that_misses_says_so(specimen):
     state, _ = f.fit_scales(initial_state(f.values))
     best = best_check(state.checks)
     assert not state.converged and not best["within"]
-    assert best["score"] == pytest.approx(abs(40.0 / 80.0 - 1.0) / 0.03)  # E: -50 % at a 3 % tolerance
+    run = [c for c in state.checks if c["verified"]][-1]
+    assert run["score"] == pytest.approx(abs(40.0 / 80.0 - 1.0) / 0.03)  # the run's E: -50 % at a 3 % tolerance
+    # better: its similarity-corrected point (E exact, UCS x the same factor), unverified, still far on UCS
+    assert not best["verified"] and best["achieved"]["young_gpa"] == pytest.approx(80.0)
+    ucs = run["achieved"]["ucs_mpa"] * 80.0 / run["achieved"]["young_gpa"]
+    assert best["score"] == pytest.approx(abs(ucs / 150.0 - 1.0) / 0.03)
 
 
 def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
