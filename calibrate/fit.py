@@ -1059,19 +1059,27 @@ class Fitter:
         judged = [k for k in METRICS if getattr(t, k) is not None]
         xs = np.arange(1, len(checks) + 1)
         qs = np.array([ch["quasi_static"] for ch in checks])
+        run = np.array([ch.get("verified", True) for ch in checks])  # False: predicted by similarity, not run
+        judged = [k for k in judged if k in METRICS]  # targets of other tests (not fitted) have no figures here
         for j, key in enumerate(judged):
             err = np.array([(ch["achieved"][key] / getattr(t, key) - 1.0) / _tolerance(t, key) for ch in checks])
             ax[1].plot(xs, err, "-", color=f"C{j}", label=PLOT_LABELS[key])
-            ax[1].plot(xs[qs], err[qs], "o", color=f"C{j}")
-            ax[1].plot(xs[~qs], err[~qs], "o", mfc="none", color=f"C{j}")
+            ax[1].plot(xs[qs & run], err[qs & run], "o", color=f"C{j}")
+            ax[1].plot(xs[~qs & run], err[~qs & run], "o", mfc="none", color=f"C{j}")
+            ax[1].plot(xs[~run], err[~run], "x", color=f"C{j}")
         if not qs.all():
             ax[1].plot([], [], "o", mfc="none", color="0.3", label="not quasi-static (cannot be returned)")
+        if not run.all():
+            ax[1].plot([], [], "x", color="0.3", label="predicted by similarity (E_b x E_t/E), not run")
         ax[1].axhspan(-1, 1, color="0.9", label="within tolerance")
         k = checks.index(best) + 1
         ax[1].axvline(k, color="k", lw=0.8, ls="--", label="returned (best)")
-        ax[1].set_xticks(xs, [ch["source"].replace("scale run ", "s").replace("iteration ", "it").split(",")[0]
-                              for ch in checks], fontsize=7)
-        ax[1].set_xlabel("hard check (s: scaling run, it: gradient iteration)")
+        def tick(source):
+            base = source.replace("scale run ", "s").replace("iteration ", "it").split(",")[0]
+            return base + ("E" if "E_b" in source else "")
+
+        ax[1].set_xticks(xs, [tick(ch["source"]) for ch in checks], fontsize=7)
+        ax[1].set_xlabel("hard check (s: scaling run, it: gradient iteration; E: at E_b x E_t/E by similarity)")
         ax[1].set_ylabel("(achieved / target - 1) / tolerance")
         ax[1].set_yscale("symlog", linthresh=1.0)
         ax[1].set_yticks([-100, -10, -1, 0, 1, 10, 100], ["-100", "-10", "-1", "0", "1", "10", "100"])
