@@ -36,7 +36,6 @@ and run.h5 / run.xdmf through ``bpmjax.io.output.RunWriter`` (docs/brazilian.md)
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
 import sys
@@ -58,8 +57,8 @@ from bpmjax.io.output import RunWriter, prepare_out_dir
 from bpmjax.packing.specimen import Specimen, pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION
 from bpmjax.scenes.plan import Plan, build
-from bpmjax.scenes.ucs import (N_PLATENS, QS_WARN, UCS_SCHEMA, QuasiStaticError, UCSConfig, config_toml,
-                               contact_modulus, softened)
+from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, QuasiStaticError, UCSConfig, config_toml,
+                               contact_modulus, judge_quasi_static, softened, write_curve)
 
 #: the command's exit code of a test that is not quasi-static (as ``bpmjax ucs``)
 EXIT_NOT_QUASI_STATIC = 4
@@ -474,18 +473,7 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
         raise
     curve = curve_columns(setup, points)
     summary = summarize(setup, curve, res.steps, res.wall_seconds, res.state)
-    qs = summary["quasi_static_error"]
-    summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
-    message = None
-    if not summary["quasi_static"]:
-        message = (f"Brazilian test: top and bottom platen forces differ by {qs * 100:.1f} % before the peak (limit "
-                   f"{QS_WARN * 100:.0f} %): the loading speed {setup.speed:g} m/s is too fast for a quasi-static test; "
-                   f"lower [platens] speed")
-        summary["status"] = f"not quasi-static: {message}"
-    else:
-        summary["status"] = "complete"
-    if message is not None and quasi_static == "warn":
-        warnings.warn(message, stacklevel=2)
+    message = judge_quasi_static(summary, "Brazilian test: top and bottom platen forces", setup.speed, quasi_static)
     result = BrazilianResult(curve, summary, setup, res.state, res.steps, res.wall_seconds)
     if out_dir is not None:
         if writer is not None:
@@ -499,12 +487,7 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
 # ---------------------------------------------------------------- outputs
 def write_outputs(result: BrazilianResult, out_dir: str):
     """curve.csv, summary.json (strict JSON: a figure not defined is null), curve.png and cracks.png."""
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "curve.csv"), "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(CURVE_COLUMNS)
-        for row in zip(*(result.curve[k] for k in CURVE_COLUMNS)):
-            w.writerow([f"{v:.9g}" for v in row])
+    write_curve(result.curve, out_dir, CURVE_COLUMNS)
     write_json(os.path.join(out_dir, "summary.json"), result.summary)
     try:
         plot_curve(result, os.path.join(out_dir, "curve.png"))

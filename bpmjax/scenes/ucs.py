@@ -682,20 +682,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
         wall = res.wall_seconds
         curve = curve_so_far()
         summary = summarize(setup, curve, res.steps, wall)
-        qs = summary["quasi_static_error"]
-        summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
-        message = None
-        if not summary["quasi_static"]:
-            message = (
-                f"UCS: top and bottom platen stresses differ by {qs * 100:.1f} % before the peak "
-                f"(limit {QS_WARN * 100:.0f} %): the loading speed {setup.speed:g} m/s is too fast for a quasi-static test; "
-                f"lower [platens] speed"
-            )
-            summary["status"] = f"not quasi-static: {message}"
-        else:
-            summary["status"] = "complete"
-        if message is not None and quasi_static == "warn":
-            warnings.warn(message, stacklevel=2)
+        message = judge_quasi_static(summary, "UCS: top and bottom platen stresses", setup.speed, quasi_static)
         result = UCSResult(curve, summary, setup, res.state, res.steps, wall)
         if out_dir is not None:
             if writer is not None:
@@ -706,13 +693,31 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     return result
 
 
-def write_curve(curve: dict, out_dir: str):
-    """curve.csv (CURVE_COLUMNS, one row per curve point)."""
+def judge_quasi_static(summary: dict, what: str, speed: float, quasi_static: str) -> str | None:
+    """The quasi-static verdict of a platen test (UCS, Brazilian) from ``summary["quasi_static_error"]``: sets
+    ``summary["quasi_static"]`` and ``summary["status"]``, warns when ``quasi_static`` is "warn"; returns the
+    message of a test that is not quasi-static (the caller raises it for "raise"), else None.  ``what``: the
+    two quantities compared ("UCS: top and bottom platen stresses")."""
+    qs = summary["quasi_static_error"]
+    summary["quasi_static"] = not qs > QS_WARN  # NaN (no pre-peak point to judge) is not a failure
+    if summary["quasi_static"]:
+        summary["status"] = "complete"
+        return None
+    message = (f"{what} differ by {qs * 100:.1f} % before the peak (limit {QS_WARN * 100:.0f} %): the loading speed "
+               f"{speed:g} m/s is too fast for a quasi-static test; lower [platens] speed")
+    summary["status"] = f"not quasi-static: {message}"
+    if quasi_static == "warn":
+        warnings.warn(message, stacklevel=3)
+    return message
+
+
+def write_curve(curve: dict, out_dir: str, columns=CURVE_COLUMNS):
+    """curve.csv (``columns``, one row per curve point)."""
     os.makedirs(out_dir, exist_ok=True)
     with open(os.path.join(out_dir, "curve.csv"), "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(CURVE_COLUMNS)
-        for row in zip(*(curve[k] for k in CURVE_COLUMNS)):
+        w.writerow(columns)
+        for row in zip(*(curve[k] for k in columns)):
             w.writerow([f"{v:.9g}" for v in row])
 
 
