@@ -205,7 +205,11 @@ def _cmd_ucs(args) -> int:
     if args.resume:  # the config is checked before the specimen is packed and built (run_ucs checks the rest)
         _refuse_other_inputs(args.out, _saved_run(args.out), config_inputs(cfg),
                              "the config (and --paper) it was started with")
-    setup = build_ucs(cfg, specimen_path=args.specimen, progress=not args.quiet)
+    with warnings.catch_warnings(record=True) as built:  # e.g. parameters calibrated at another particle size
+        warnings.simplefilter("always")
+        setup = build_ucs(cfg, specimen_path=args.specimen, progress=not args.quiet)
+    for w in built:
+        print(f"bpmjax: warning: {w.message}", file=sys.stderr)
     print(
         f"UCS test: {setup.model.spec.n_particles} particles, {setup.n_beams} beams, "
         f"specimen {setup.diameter * 1e3:.1f} mm x {setup.height * 1e3:.1f} mm, platen speed {setup.speed:g} m/s, "

@@ -1013,6 +1013,9 @@ class Fitter:
                   for k, v in state.values.items()}
         params["youngs_modulus"]["fitted"] = "youngs_modulus" in self.options.fit
         cfg = config_of(final.setup)  # the parameters, platen speed and time step of the final run, written out
+        radii = np.asarray(final.setup.model.topology.radius, np.float64)
+        # the particle size these parameters hold for: bpmjax ucs warns on a specimen of another size
+        cfg.sections["calibration"] = {"mean_radius_m": float(np.mean(radii)), "n_spheres": int(len(radii))}
         spec_path = os.path.join(out_dir, "specimen.h5")
         if self.specimen is not None:
             write_specimen(spec_path, self.specimen)

@@ -375,6 +375,17 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
     assert r_summary == s_summary and r_params == s_params
     for name in ("calibrated.toml", "history.csv", "params.json"):
         assert (tmp_path / "b" / name).read_text() == (tmp_path / "a" / name).read_text(), name
+    # the parameters carry the particle size they were fitted at; another size is warned about
+    from bpmjax.scenes.ucs import RESOLUTION_TOLERANCE, resolution_warning
+
+    cal = load_config(str(tmp_path / "a" / "calibrated.toml"))
+    assert cal["calibration"]["mean_radius_m"] == pytest.approx(float(np.mean(specimen.radii)), rel=1e-12)
+    assert cal["calibration"]["n_spheres"] == len(specimen.radii)
+    assert resolution_warning(cal, specimen) is None
+    finer = type(specimen)(positions=specimen.positions * 0.5, radii=specimen.radii * (1 - 2 * RESOLUTION_TOLERANCE),
+                           layer=specimen.layer, beam_pairs=specimen.beam_pairs)
+    message = resolution_warning(cal, finer)
+    assert message is not None and "calibrate at this particle size" in message
 
     def strict(token):  # NaN / Infinity are not JSON
         raise AssertionError(f"summary.json holds {token}")

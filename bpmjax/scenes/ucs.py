@@ -108,7 +108,13 @@ UCS_SCHEMA = {
         "output_every": ("count", 1000),
     },
     "damping": {"local": ("local_damping", 0.0), "viscous": ("nonnegative", 8.0e4)},
+    # the particle size a calibrated parameter set was fitted at (bpmjax-calibrate fit writes it into
+    # calibrated.toml): a specimen of another size gets a warning (resolution_warning)
+    "calibration": {"mean_radius_m": ("positive", None), "n_spheres": ("count", None)},
 }
+# bonded-particle parameters belong to the particle size they were fitted at; a specimen whose mean radius
+# differs from it by more than this fraction is warned about
+RESOLUTION_TOLERANCE = 0.1
 #: the two platens are walls of the UCS test (the per-step record of each is kept: caps max_steps)
 N_PLATENS = 2
 
@@ -304,6 +310,9 @@ def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, p
         cfg = replace_config(cfg, {"beams": {"diameter_ratio": float(values["diameter_ratio"])}})
         values = {k: v for k, v in values.items() if k != "diameter_ratio"}
     spec_ = specimen if specimen is not None else load_specimen(cfg, specimen_path, progress)
+    message = resolution_warning(cfg, spec_)
+    if message is not None:
+        warnings.warn(message, stacklevel=2)
     plan, geo = ucs_plan(cfg, spec_)
     b = build(plan)
     setup = UCSSetup(b.model, b.params, b.state, critical_time_step=b.critical_time_step, config=cfg,
@@ -311,6 +320,23 @@ def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, p
     if values:
         setup = setup.with_params(candidate_params(setup, values))
     return setup
+
+
+def resolution_warning(cfg: UCSConfig, specimen) -> str | None:
+    """Why ``cfg``'s calibrated parameters may not hold on ``specimen`` (its mean sphere radius is not the one
+    they were fitted at, ``[calibration] mean_radius_m``, within RESOLUTION_TOLERANCE), or None."""
+    cal = cfg.sections.get("calibration") or {}
+    fitted = cal.get("mean_radius_m")
+    if fitted is None:
+        return None
+    radius = float(np.mean(np.asarray(specimen.radii, np.float64)))
+    if abs(radius / fitted - 1.0) <= RESOLUTION_TOLERANCE:
+        return None
+    n = cal.get("n_spheres")
+    return (f"{cfg.path or 'the config'}: these beam parameters were calibrated on spheres of mean radius "
+            f"{fitted * 1e3:.3g} mm{f' ({n} spheres)' if n else ''}; this specimen's is {radius * 1e3:.3g} mm "
+            f"({len(specimen.radii)} spheres). Bonded-particle parameters do not carry across particle sizes (UCS and "
+            f"E move with it), so this test need not match the lab: calibrate at this particle size")
 
 
 def replace_config(cfg: UCSConfig, replace: dict) -> UCSConfig:
