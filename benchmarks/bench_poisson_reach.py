@@ -57,12 +57,15 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tiny", action="store_true", help="one case, loaded to 0.05 %% (a smoke run)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--gaps", default=None, help="comma-separated gap tolerances (default 0.05,0.2,0.4)")
     ap.add_argument("--precision", default="float64", choices=("float64", "float32"),
                     help="float64 (default: the physics; float32 runs of thick beams start with rounding energy)")
     args = ap.parse_args(argv)
     cfg = load_config(DEFAULT_CONFIG)
     base = load_specimen(cfg)
     gaps = (0.2,) if args.tiny else (0.05, 0.2, 0.4)
+    if args.gaps:
+        gaps = tuple(float(g) for g in args.gaps.split(","))
     betas = (1 / 6,) if args.tiny else (1 / 24, 1 / 12, 1 / 6, 1 / 3, 2 / 3, 1.0)
     base_speed = cfg["platens"]["speed"]
     speeds = (base_speed,) if args.tiny else (base_speed, base_speed / 4)
