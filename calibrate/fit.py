@@ -62,6 +62,7 @@ from tqdm import tqdm
 
 from bpmjax.core.errors import InputError
 from bpmjax.io.jsonfile import write_json
+from bpmjax.io.plots import pyplot, save_figure
 from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
 from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
@@ -1038,10 +1039,7 @@ class Fitter:
         return summary, params, final
 
     def _plot(self, out_dir, final, history, checks, status):
-        import matplotlib  # noqa: PLC0415 (optional extra)
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+        plt = pyplot()
 
         fig, ax = plt.subplots(1, 2, figsize=(12, 4.6))
         c = final.curve
@@ -1088,6 +1086,4 @@ class Fitter:
         ax[1].set_yticks([-100, -10, -1, 0, 1, 10, 100], ["-100", "-10", "-1", "0", "1", "10", "100"])
         ax[1].legend(fontsize=8)
         fig.suptitle(status, fontsize=9, color="C2" if status.startswith("converged") else "C3")
-        fig.tight_layout()
-        fig.savefig(os.path.join(out_dir, "fit.png"), dpi=110)
-        plt.close(fig)
+        save_figure(fig, os.path.join(out_dir, "fit.png"))

@@ -59,6 +59,7 @@ from tqdm import tqdm
 from bpmjax.contacts import neighbours
 from bpmjax.core.errors import MAX_REALLOCATIONS, Error, InputError, SimulationError, describe
 from bpmjax.io.config import SceneError, read_toml, validate_section
+from bpmjax.io.plots import pyplot, save_figure
 from bpmjax.scenes.metrics import labelled
 from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
 from calibrate.defaults import DEFAULT_CONFIG
@@ -666,10 +667,7 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
 def plot_sweep(result: SweepResult, path: str, scales: dict | None = None,
                metrics: Sequence[str] = ("ucs_mpa", "young_gpa", "poisson", "peak_strain")):
     """Each metric against each parameter (sound members; failed ones counted in the title)."""
-    import matplotlib  # noqa: PLC0415 (optional extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+    plt = pyplot()
 
     names = list(result.parameters)
     ok = result.status == 0
@@ -688,6 +686,4 @@ def plot_sweep(result: SweepResult, path: str, scales: dict | None = None,
                 ax.set_xlabel(f"{p} ({PARAMETERS[p]})")
     failed = int(np.sum(result.status > 0))
     fig.suptitle(f"sweep: {len(ok)} members, {int(ok.sum())} sound, {failed} failed")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)

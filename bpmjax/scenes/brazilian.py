@@ -54,6 +54,7 @@ from bpmjax.host import runner
 from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
 from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import RunWriter, prepare_out_dir
+from bpmjax.io.plots import pyplot, save_figure
 from bpmjax.packing.specimen import Specimen, pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION
 from bpmjax.scenes.plan import Plan, build
@@ -499,10 +500,7 @@ def write_outputs(result: BrazilianResult, out_dir: str):
 def plot_curve(result: BrazilianResult, path: str):
     """curve.png: the platen force (and 2P/(pi D t)) against the platen travel; the stress measured at the
     centre against Hertz's 2P/(pi D t); the broken beams."""
-    import matplotlib  # noqa: PLC0415 (optional extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+    plt = pyplot()
 
     c, s = result.curve, result.summary
     u, force = c["displacement_mm"], c["force_kN"]
@@ -554,17 +552,12 @@ def plot_curve(result: BrazilianResult, path: str):
     fig.suptitle(f"Brazilian test: disc {s['diameter_m'] * 1e3:.1f} mm x {s['thickness_m'] * 1e3:.1f} mm, "
                  f"{s['n_particles']} particles, {s['n_beams']} beams, quasi-static error {qs_text}, status: "
                  f"{s.get('status', 'complete').split(':')[0]}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_cracks(result: BrazilianResult, path: str):
     """cracks.png: broken-beam midpoints over the disc face (x-z, seen along the axis), mm."""
-    import matplotlib  # noqa: PLC0415 (optional extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+    plt = pyplot()
 
     setup = result.setup
     x = np.asarray(result.final_state.position, np.float64)
@@ -592,9 +585,7 @@ def plot_cracks(result: BrazilianResult, path: str):
                   f";\n{ratio:.2f} x their mean density inside |x| < D/4 (at most 1.64)")
     a.set_title(f"broken beams ({int(d.sum())} of {len(d)}) at the end of the test, seen along the disc axis"
                 f"{ratio_text}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 # ---------------------------------------------------------------- the command

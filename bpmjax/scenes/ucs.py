@@ -60,6 +60,7 @@ from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_
 from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import RunWriter, differing_inputs, digest, read_checkpoint
 from bpmjax.io.scene import SCHEMA
+from bpmjax.io.plots import pyplot, save_figure
 from bpmjax.packing.specimen import pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION, labelled, ucs_metrics
 from bpmjax.scenes.plan import Plan, build
@@ -762,10 +763,7 @@ def plot_curve(result: UCSResult, path: str):
     """curve.png: the stress against the axial, lateral and volumetric strains (lateral negative: the
     specimen bulges), the strains against each other (Poisson's ratio is the slope), the broken beams.
     Strains in %; curve.csv and summary.json give them as fractions."""
-    import matplotlib  # noqa: PLC0415 (optional extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+    plt = pyplot()
 
     c, s = result.curve, result.summary
     eps, lat, sig = c["axial_strain"] * 100, c["lateral_strain"] * 100, c["axial_stress_MPa"]
@@ -819,17 +817,12 @@ def plot_curve(result: UCSResult, path: str):
     fig.suptitle(f"UCS test: {s['n_particles']} particles, {s['n_beams']} beams, quasi-static error "
                  f"{s['quasi_static_error'] * 100:.1f} %, status: {s.get('status', 'complete').split(':')[0]}   "
                  f"(strains in %; curve.csv and summary.json give fractions)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_cracks(result: UCSResult, path: str):
     """Broken-beam midpoints in two side views (x-z, y-z) over the intact specimen outline."""
-    import matplotlib  # noqa: PLC0415 (optional extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # noqa: PLC0415 (optional extra)
+    plt = pyplot()
 
     topo = result.setup.model.topology
     x = np.asarray(result.final_state.position)
@@ -847,6 +840,4 @@ def plot_cracks(result: UCSResult, path: str):
     handles, labels = ax[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, markerscale=3)
     fig.suptitle(f"broken beams ({int(d.sum())} of {len(d)}) at the end of the test, seen through the specimen")
-    fig.tight_layout(rect=(0, 0.06, 1, 1))  # room for the legend below
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path, rect=(0, 0.06, 1, 1))  # room for the legend below
