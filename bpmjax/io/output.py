@@ -48,14 +48,18 @@ from bpmjax.core.errors import InputError
 class RunWriter:
     """Appends frames of a run to ``DIR/run.h5`` (via a temporary name)."""
 
-    def __init__(self, out_dir, model, scene_text: str = "", group_names=(), wall_names=()):
-        os.makedirs(out_dir, exist_ok=True)
+    def _bind(self, out_dir, model, group_names, wall_names):
+        """The folder, file names, model and names a writer (new or reopened) works with."""
         self.dir = str(out_dir)
         self.path = os.path.join(self.dir, "run.h5")
         self.tmp = self.path + ".tmp"
         self.model = model
         self.group_names = list(group_names)
         self.wall_names = list(wall_names)
+
+    def __init__(self, out_dir, model, scene_text: str = "", group_names=(), wall_names=()):
+        os.makedirs(out_dir, exist_ok=True)
+        self._bind(out_dir, model, group_names, wall_names)
         n, b = model.spec.n_particles, model.spec.n_beams
         self.f = h5py.File(self.tmp, "w")
         f = self.f
@@ -96,12 +100,7 @@ class RunWriter:
         """A writer that continues the interrupted ``DIR/run.h5``: a copy (``run.h5.tmp``) keeping its frames
         on the schedule, without its per-step measures and checkpoint (the resumed run writes them again)."""
         self = cls.__new__(cls)
-        self.dir = str(out_dir)
-        self.path = os.path.join(self.dir, "run.h5")
-        self.tmp = self.path + ".tmp"
-        self.model = model
-        self.group_names = list(group_names)
-        self.wall_names = list(wall_names)
+        self._bind(out_dir, model, group_names, wall_names)
         shutil.copyfile(self.path, self.tmp)
         self.f = h5py.File(self.tmp, "r+")
         f = self.f
