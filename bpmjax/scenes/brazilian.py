@@ -200,13 +200,11 @@ class BrazilianSetup:
 def brazilian_plan(cfg: BrazilianConfig, specimen):
     """The test's plan (``bpmjax.scenes.plan``) and its geometry: the disc between two platens touching it.
 
-    The positions are rounded to the model's precision first, so that the beams' rest lengths are those of
-    the numbers the model holds: a float32 model of the turned disc otherwise starts with beams strained
-    by the rounding (measured: 7.7e-9 J on a 973-sphere disc, which stopped the run at step 3 on the
-    energy check; 8e-10 J and no stop once rounded)."""
+    (The beams' rest state is built from the positions rounded to the model's precision by
+    ``bpmjax.core.build.build_model``, as for every scene: a float32 turned disc built from unrounded positions
+    started with beams strained by the rounding, 7.7e-9 J on a 973-sphere disc, and stopped at step 3.)"""
     r = np.asarray(specimen.radii, np.float64)
     x = disc_positions(specimen.positions, r)
-    x = x.astype(np.dtype(cfg["simulation"]["precision"])).astype(np.float64)
     pl = cfg["platens"]
     z_bot = float(np.min(x[:, 2] - r))
     z_top = float(np.max(x[:, 2] + r))
