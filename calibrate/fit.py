@@ -685,12 +685,18 @@ class Fitter:
     def fitted_names(self):
         return [k for k in ("strain_threshold", "angle_threshold", "weibull_modulus") if k in self.options.fit]
 
+    def unfitted_targets(self) -> dict:
+        """Target -> the parameter it needs that the options leave unfitted (Poisson's ratio is set by the
+        diameter ratio alone): such a target is reported, never judged."""
+        if self.targets.poisson is not None and "diameter_ratio" not in self.options.fit:
+            return {"poisson": "diameter_ratio"}
+        return {}
+
     def _judged(self, reachable=None):
-        """The targets a fit is judged on: those given, reachable, and fitted (Poisson's ratio only
-        when the diameter ratio is fitted)."""
+        """The targets a fit is judged on: those given, reachable, and fitted."""
         unreachable = self.unreachable(reachable)
         return [key for key in METRICS if getattr(self.targets, key) is not None and key not in unreachable
-                and not (key == "poisson" and "diameter_ratio" not in self.options.fit)]
+                and key not in self.unfitted_targets()]
 
     def within_tolerance(self, summary, reachable=None) -> bool:
         """Whether a hard run's summary meets every judged target (E of the target's kind) and is
@@ -970,6 +976,9 @@ class Fitter:
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
                                    f"{unreachable[key][1]:.3f} over diameter ratios {DIAMETER_RATIO_RANGE[0]:.3f} to "
                                    f"{DIAMETER_RATIO_RANGE[1]:.3f}; the nearest end is kept and the other targets fitted")
+            elif key in self.unfitted_targets():
+                entry["status"] = (f"not fitted: {self.unfitted_targets()[key]} is not among the fitted parameters "
+                                   f"(--fit); reported, not judged")
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             metrics[key] = entry
@@ -988,8 +997,9 @@ class Fitter:
             status = "converged: every reachable target within tolerance"
             if unreachable:
                 status += f" ({', '.join(unreachable)} unreachable)"
-            if self.not_fitted:
-                status += f" ({', '.join(self.not_fitted)} not fitted)"
+            not_fitted = self.not_fitted + list(self.unfitted_targets())
+            if not_fitted:
+                status += f" ({', '.join(not_fitted)} not fitted)"
         summary = {
             "status": status,
             "metrics": metrics,

@@ -409,3 +409,14 @@ def test_a_target_the_fit_cannot_run_is_reported_not_fitted(specimen, tmp_path):
     bts = summary["metrics"]["bts_mpa"]
     assert bts["target"] == 8.8 and bts["achieved"] is None and bts["status"].startswith("not fitted")
     assert "bts_mpa not fitted" in summary["status"]
+
+
+def test_a_target_whose_parameter_is_not_fitted_is_reported_not_judged(specimen, tmp_path):
+    """Poisson's ratio with the diameter ratio left out of ``fit``: nothing can move it, so it is neither met
+    nor missed: its status says which parameter it needs, and the fit's status lists it as not fitted."""
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, poisson=0.25), runs=4)
+    assert "diameter_ratio" not in f.options.fit
+    summary, _, _ = f.run(str(tmp_path), progress=False)
+    nu = summary["metrics"]["poisson"]
+    assert nu["target"] == 0.25 and nu["status"].startswith("not fitted: diameter_ratio")
+    assert summary["status"].startswith("converged") and "poisson not fitted" in summary["status"]
