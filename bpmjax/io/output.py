@@ -12,6 +12,8 @@ run.h5 (SI units; T frames, N particles, B beams)::
     beam_pairs (B,2)
     radii (N)                     m
     energy/kinetic, energy/beam, energy/contact (T)   J
+    xdmf/<dataset>/<k>            frame k of positions, velocities, angular_velocities, quaternions,
+                                  beam_damage: HDF5 virtual datasets (no copy) that run.xdmf reads
     steps/<measure>               every step: time, kinetic, beam_energy, broken, group_force, ...
     attrs: scene (the scene file text), status ("complete", "failed: ..." or "interrupted"), bpmjax_version
     checkpoint/                   status "interrupted" only: what continues the run exactly
@@ -107,7 +109,7 @@ class RunWriter:
         keep = int(f["checkpoint"].attrs["frames"])
         for name in self.FRAME_DATASETS:
             f[name].resize(keep, axis=0)
-        for name in ("steps", "walls", "checkpoint"):
+        for name in ("steps", "walls", "checkpoint", "xdmf"):
             if name in f:
                 del f[name]
         f.attrs["status"] = "running"
@@ -167,6 +169,7 @@ class RunWriter:
         for k, v in (extra_attrs or {}).items():
             f.attrs[k] = v
         f.attrs["status"] = status
+        add_frame_views(f)  # what run.xdmf reads, frame by frame
         f.close()
         os.replace(self.tmp, self.path)
         write_xdmf(self.path, os.path.join(self.dir, "run.xdmf"))
@@ -289,52 +292,95 @@ def digest(*arrays) -> str:
     return h.hexdigest()[:16]
 
 
+# What run.xdmf shows, {array name in ParaView: (run.h5 dataset, XDMF AttributeType, Center)}; the geometry
+# is `positions`, the cells are the beams (`beam_pairs`, lines), or the particles (vertices) in a scene
+# without beams. Not shown: `beam_broken` (XDMF has no boolean type, and it is damage >= 0.5: a threshold of
+# `damage` shows it) and the per-frame scalars (`time` is each frame's Time; the energies).
+XDMF_ARRAYS = {
+    "radius": ("radii", "Scalar", "Node"),
+    "velocity": ("velocities", "Vector", "Node"),
+    "angular_velocity": ("angular_velocities", "Vector", "Node"),
+    # w first, body -> lab; "Vector" with 4 components: what both ParaView readers (XDMF Reader, Xdmf3Reader)
+    # read as 4 components per point ("Matrix" is one 4N-component tuple to the first)
+    "orientation": ("quaternions", "Vector", "Node"),
+    "damage": ("beam_damage", "Scalar", "Cell"),
+}
+# the per-frame datasets run.xdmf reads one frame at a time, through xdmf/<dataset>/<frame>
+XDMF_FRAME_DATASETS = ("positions", "velocities", "angular_velocities", "quaternions", "beam_damage")
+
+
+def add_frame_views(f):
+    """``xdmf/<dataset>/<k>`` in an open, writable run.h5: frame k of each of ``XDMF_FRAME_DATASETS`` as an
+    HDF5 virtual dataset (no copy: it reads ``<dataset>[k]`` of the same file), replacing any earlier ones.
+
+    run.xdmf names whole datasets only, never a HyperSlab of one: readers that support no HyperSlab (meshio)
+    then read every frame, as ParaView does. A zero-width dataset (no beams) gets none."""
+    if "xdmf" in f:
+        del f["xdmf"]
+    frames = f["time"].shape[0]
+    for name in XDMF_FRAME_DATASETS:
+        d = f[name]
+        if 0 in d.shape[1:]:
+            continue
+        source = h5py.VirtualSource(".", "/" + name, shape=d.shape, dtype=d.dtype)  # ".": this same file
+        for k in range(frames):
+            layout = h5py.VirtualLayout(shape=d.shape[1:], dtype=d.dtype)
+            layout[...] = source[k]
+            f.create_virtual_dataset(f"xdmf/{name}/{k}", layout)
+
+
+def _has_frame_views(f) -> bool:
+    frames = f["time"].shape[0]
+    return all(0 in f[name].shape[1:] or (f"xdmf/{name}" in f and len(f[f"xdmf/{name}"]) == frames)
+               for name in XDMF_FRAME_DATASETS)
+
+
+def _data_item(f, h5, path) -> str:
+    """An XDMF DataItem naming the whole dataset ``path`` of run.h5, with its own shape and number type."""
+    d = f[path]
+    kind = {"f": "Float", "i": "Int", "u": "UInt"}[d.dtype.kind]
+    dims = " ".join(str(s) for s in d.shape)
+    return (f'<DataItem Dimensions="{dims}" NumberType="{kind}" Precision="{d.dtype.itemsize}" Format="HDF">'
+            f"{h5}:{path}</DataItem>")
+
+
 def write_xdmf(h5_path: str, xdmf_path: str):
-    """An XDMF 3 file that lets ParaView open run.h5 directly (particles as points, beams as lines)."""
+    """An XDMF 3 file that lets ParaView (and meshio) open run.h5 directly: a temporal collection with one
+    uniform grid per frame, particles as points, beams as lines (``XDMF_ARRAYS``: what each frame shows).
+
+    Every DataItem names a whole HDF5 dataset: the static ones (``radii``, ``beam_pairs``, ``point_ids``)
+    and, for frame k, the views ``xdmf/<dataset>/<k>`` (``add_frame_views``; added here to a run.h5 that
+    lacks them). A scene without beams has the particles as vertex cells."""
+    with h5py.File(h5_path, "r") as f:
+        current = _has_frame_views(f)
+    if not current:
+        with h5py.File(h5_path, "r+") as f:
+            add_frame_views(f)
+    h5 = os.path.basename(h5_path)
+    grids = []
     with h5py.File(h5_path, "r") as f:
         t = f["time"][()]
         n = f["radii"].shape[0]
         b = f["beam_pairs"].shape[0]
-    h5 = os.path.basename(h5_path)
-    grids = []
-    for k, tk in enumerate(t):
-        def slab(name, width, dtype="Float", prec=8):
-            return (
-                f'<DataItem ItemType="HyperSlab" Dimensions="{n} {width}">'
-                f'<DataItem Dimensions="3 3" Format="XML">{k} 0 0 1 1 1 1 {n} {width}</DataItem>'
-                f'<DataItem Dimensions="{len(t)} {n} {width}" NumberType="{dtype}" Precision="{prec}" Format="HDF">{h5}:/{name}</DataItem>'
-                f"</DataItem>"
-            )
-
-        beam_attr = (
-            f'<DataItem ItemType="HyperSlab" Dimensions="{b}">'
-            f'<DataItem Dimensions="3 2" Format="XML">{k} 0 1 1 1 {b}</DataItem>'
-            f'<DataItem Dimensions="{len(t)} {b}" NumberType="Float" Precision="8" Format="HDF">{h5}:/beam_damage</DataItem>'
-            f"</DataItem>"
-        )
-        particles = (
-            f'<Grid Name="particles" GridType="Uniform">'
-            f'<Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1">'
-            f'<DataItem Dimensions="{n}" NumberType="Int" Precision="8" Format="HDF">{h5}:/point_ids</DataItem></Topology>'
-            f'<Geometry GeometryType="XYZ">{slab("positions", 3)}</Geometry>'
-            f'<Attribute Name="radius" AttributeType="Scalar" Center="Node">'
-            f'<DataItem Dimensions="{n}" NumberType="Float" Precision="8" Format="HDF">{h5}:/radii</DataItem></Attribute>'
-            f'<Attribute Name="velocity" AttributeType="Vector" Center="Node">{slab("velocities", 3)}</Attribute>'
-            f"</Grid>"
-        )
-        beams = ""
         if b:
-            beams = (
-                f'<Grid Name="beams" GridType="Uniform">'
-                f'<Topology TopologyType="Polyline" NumberOfElements="{b}" NodesPerElement="2">'
-                f'<DataItem Dimensions="{b} 2" NumberType="Int" Precision="8" Format="HDF">{h5}:/beam_pairs</DataItem></Topology>'
-                f'<Geometry GeometryType="XYZ">{slab("positions", 3)}</Geometry>'
-                f'<Attribute Name="damage" AttributeType="Scalar" Center="Cell">{beam_attr}</Attribute>'
-                f"</Grid>"
-            )
-        grids.append(
-            f'<Grid Name="frame{k}" GridType="Collection" CollectionType="Spatial"><Time Value="{tk:.9g}"/>{particles}{beams}</Grid>'
-        )
+            topology = (f'<Topology TopologyType="Polyline" NumberOfElements="{b}" NodesPerElement="2">'
+                        f'{_data_item(f, h5, "/beam_pairs")}</Topology>')
+        else:
+            topology = (f'<Topology TopologyType="Polyvertex" NumberOfElements="{n}" NodesPerElement="1">'
+                        f'{_data_item(f, h5, "/point_ids")}</Topology>')
+        for k, tk in enumerate(t):
+            items = [f'<Grid Name="frame{k}" GridType="Uniform">',
+                     f'<Time Value="{float(tk)!r}"/>',  # repr: the exact time of run.h5
+                     topology,
+                     f'<Geometry GeometryType="XYZ">{_data_item(f, h5, f"/xdmf/positions/{k}")}</Geometry>']
+            for name, (dataset, kind, center) in XDMF_ARRAYS.items():
+                if center == "Cell" and not b:
+                    continue  # no beams: no beam arrays
+                path = f"/xdmf/{dataset}/{k}" if dataset in XDMF_FRAME_DATASETS else f"/{dataset}"
+                items.append(f'<Attribute Name="{name}" AttributeType="{kind}" Center="{center}">'
+                             f"{_data_item(f, h5, path)}</Attribute>")
+            items.append("</Grid>")
+            grids.append("".join(items))
     text = (
         '<?xml version="1.0" ?>\n<Xdmf Version="3.0"><Domain>'
         '<Grid Name="run" GridType="Collection" CollectionType="Temporal">\n'
