@@ -62,7 +62,7 @@ from tqdm import tqdm
 
 from bpmjax.core.errors import InputError
 from bpmjax.io.jsonfile import write_json
-from bpmjax.io.plots import pyplot, save_figure
+from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
 from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
@@ -1049,9 +1049,7 @@ class Fitter:
         return summary, params, final
 
     def _plot(self, out_dir, final, history, checks, status):
-        plt = pyplot()
-
-        fig, ax = plt.subplots(1, 2, figsize=(12, 4.6))
+        fig, ax = subplots(1, 2, figsize=(12, 4.6))
         c = final.curve
         best = best_check(checks)
         ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"], label=f"simulated: best check ({best['source']})")

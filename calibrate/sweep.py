@@ -59,7 +59,7 @@ from tqdm import tqdm
 from bpmjax.contacts import neighbours
 from bpmjax.core.errors import MAX_REALLOCATIONS, Error, InputError, SimulationError, describe
 from bpmjax.io.config import SceneError, read_toml, validate_section
-from bpmjax.io.plots import pyplot, save_figure
+from bpmjax.io.plots import save_figure, subplots
 from bpmjax.scenes.metrics import labelled
 from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
 from calibrate.defaults import DEFAULT_CONFIG
@@ -667,11 +667,10 @@ def run_sweep_file(path: str, out_dir: str, overwrite: bool = False, progress: b
 def plot_sweep(result: SweepResult, path: str, scales: dict | None = None,
                metrics: Sequence[str] = ("ucs_mpa", "young_gpa", "poisson", "peak_strain")):
     """Each metric against each parameter (sound members; failed ones counted in the title)."""
-    plt = pyplot()
 
     names = list(result.parameters)
     ok = result.status == 0
-    fig, axes = plt.subplots(len(metrics), len(names), figsize=(3.2 * len(names), 2.4 * len(metrics)),
+    fig, axes = subplots(len(metrics), len(names), figsize=(3.2 * len(names), 2.4 * len(metrics)),
                              squeeze=False, sharex="col")
     for j, p in enumerate(names):
         x = result.parameters[p]

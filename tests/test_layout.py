@@ -80,3 +80,21 @@ def test_import_changes_no_global_setting():
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_writing_a_figure_leaves_the_callers_matplotlib_alone():
+    """The commands' figures (fit.png, curve.png, ...) are drawn on standalone figures: a notebook that plots
+    inline keeps its backend and its current figures after a fit or a UCS run wrote its own (a fresh process:
+    the backend is chosen once per process)."""
+    code = (
+        "import matplotlib; matplotlib.use('svg'); import matplotlib.pyplot as plt, os, tempfile\n"
+        "mine = plt.figure()\n"
+        "from bpmjax.io.plots import save_figure, subplots\n"
+        "fig, ax = subplots(1, 2, figsize=(4, 3)); ax[0].plot([0, 1], [0, 1])\n"
+        "path = os.path.join(tempfile.mkdtemp(), 'f.png'); save_figure(fig, path)\n"
+        "assert open(path, 'rb').read(8) == b'\\x89PNG\\r\\n\\x1a\\n'\n"
+        "assert matplotlib.get_backend() == 'svg', matplotlib.get_backend()\n"
+        "assert plt.get_fignums() == [mine.number] and plt.gcf() is mine\n"
+    )
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+    assert p.returncode == 0, p.stderr

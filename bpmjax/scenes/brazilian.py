@@ -54,7 +54,7 @@ from bpmjax.host import runner
 from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_section
 from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import RunWriter, prepare_out_dir
-from bpmjax.io.plots import pyplot, save_figure
+from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import Specimen, pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION
 from bpmjax.scenes.plan import Plan, build
@@ -498,11 +498,10 @@ def write_outputs(result: BrazilianResult, out_dir: str):
 def plot_curve(result: BrazilianResult, path: str):
     """curve.png: the platen force (and 2P/(pi D t)) against the platen travel; the stress measured at the
     centre against Hertz's 2P/(pi D t); the broken beams."""
-    plt = pyplot()
 
     c, s = result.curve, result.summary
     u, force = c["displacement_mm"], c["force_kN"]
-    fig, ax = plt.subplots(1, 3, figsize=(16, 4.6))
+    fig, ax = subplots(1, 3, figsize=(16, 4.6))
     a = ax[0]
     a.plot(u, force, color="C0", label="P, mean of the platens")
     a.plot(u, c["force_top_kN"], lw=0.5, alpha=0.6, color="C4", label="top / bottom platen")
@@ -555,7 +554,6 @@ def plot_curve(result: BrazilianResult, path: str):
 
 def plot_cracks(result: BrazilianResult, path: str):
     """cracks.png: broken-beam midpoints over the disc face (x-z, seen along the axis), mm."""
-    plt = pyplot()
 
     setup = result.setup
     x = np.asarray(result.final_state.position, np.float64)
@@ -563,7 +561,7 @@ def plot_cracks(result: BrazilianResult, path: str):
     mid = broken_midpoints(setup, x, result.final_state.damage) * 1e3
     radius = 0.5 * setup.diameter * 1e3
     band = CENTRAL_BAND * setup.diameter * 1e3
-    fig, a = plt.subplots(figsize=(6.4, 6.8))
+    fig, a = subplots(figsize=(6.4, 6.8))
     a.scatter(x[:, 0] * 1e3, x[:, 2] * 1e3, s=2, c="0.75", label="particle centres (final)")
     a.scatter(mid[:, 0], mid[:, 2], s=8, c="crimson", label="broken beam (its midpoint)")
     phi = np.linspace(0.0, 2.0 * np.pi, 200)

@@ -60,7 +60,7 @@ from bpmjax.io.config import SceneError, read_toml, record_step_limit, validate_
 from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import RunWriter, differing_inputs, digest, read_checkpoint
 from bpmjax.io.scene import SCHEMA
-from bpmjax.io.plots import pyplot, save_figure
+from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION, labelled, ucs_metrics
 from bpmjax.scenes.plan import Plan, build
@@ -763,14 +763,13 @@ def plot_curve(result: UCSResult, path: str):
     """curve.png: the stress against the axial, lateral and volumetric strains (lateral negative: the
     specimen bulges), the strains against each other (Poisson's ratio is the slope), the broken beams.
     Strains in %; curve.csv and summary.json give them as fractions."""
-    plt = pyplot()
 
     c, s = result.curve, result.summary
     eps, lat, sig = c["axial_strain"] * 100, c["lateral_strain"] * 100, c["axial_stress_MPa"]
     vol = eps + 2.0 * lat  # volumetric strain, compaction positive (small strains)
     k = int(np.argmax(sig)) if len(sig) else 0
     pre, post = slice(0, k + 1), slice(k, None)  # after the peak the specimen fragments: drawn thin
-    fig, ax = plt.subplots(1, 3, figsize=(15, 4.6))
+    fig, ax = subplots(1, 3, figsize=(15, 4.6))
     a = ax[0]
     a.plot(eps, sig, color="C0", label="axial strain (mean of the platens' stresses)")
     a.plot(eps, c["stress_top_MPa"], lw=0.5, alpha=0.6, color="C4", label="top / bottom platen")
@@ -822,14 +821,13 @@ def plot_curve(result: UCSResult, path: str):
 
 def plot_cracks(result: UCSResult, path: str):
     """Broken-beam midpoints in two side views (x-z, y-z) over the intact specimen outline."""
-    plt = pyplot()
 
     topo = result.setup.model.topology
     x = np.asarray(result.final_state.position)
     d = np.asarray(result.final_state.damage) >= 0.5
     i, j = np.asarray(topo.beam_i)[d], np.asarray(topo.beam_j)[d]
     mid = 0.5 * (x[i] + x[j]) * 1e3
-    fig, ax = plt.subplots(1, 2, figsize=(7.5, 6.4))
+    fig, ax = subplots(1, 2, figsize=(7.5, 6.4))
     for k, (a, name) in enumerate([(0, "x"), (1, "y")]):
         ax[k].scatter(x[:, a] * 1e3, x[:, 2] * 1e3, s=1, c="0.8", label="particle centres (final)")
         ax[k].scatter(mid[:, a], mid[:, 2], s=4, c="crimson", label="broken beam (its midpoint)")
