@@ -40,6 +40,7 @@ SLOW = {
     "bench_ucs": "UCS runs at several speeds and time steps (71 s tiny)",
     "bench_contacts": "compiles contact steps for several pair counts (87 s tiny beside another test file)",
     "bench_poisson_reach": "builds and runs an elastic UCS set-up (the UCS path is covered by test_ucs)",
+    "bench_gpu": "runs bench_scaling's and bench_sweep's tiny runs (both slow) and a 15 s UCS run (187 s tiny, load ~4)",
 }
 # measured tiny wall times, two at a time, load average ~5 on the 2-core machine: calibrate 472 s,
 # contact_stage 326 s, gradient 115 s, lammps 54 s, scaling 58 s, speed_error 118 s (slow);
