@@ -21,6 +21,21 @@ the neighbour-list rebuilds per 1000 steps over all timed calls.
 Run ``python benchmarks/bench_contact_stage.py`` (10,648 particles) or ``--tiny`` for a
 smoke run (343 particles).  Prints a table, writes
 ``benchmarks/results/contact_stage[_tiny].json`` with the machine info.
+
+``--compact`` (issue #16 item 2, "contacts only where they can load") times instead, on the
+block at rest in float32 (every candidate pair bonded, no beam broken), the previous contact
+path (``ContactSpec(compact=False)``: the Hertz law on every slot, a binary search for bonded
+pairs every step, every sphere against every wall) against the compact one (the default:
+candidates only, bonds recorded per slot at the list build, the wall law on touching spheres
+only), each with 2 walls 1 m away ("far"), or pressed 0.5 % ("touching": no beam breaks within
+the timed steps) or 5 % ("pressed": beams near the platens break within the first steps, so
+the timed steps have contact candidates) of a radius into the top and bottom faces.  Three timings per variant, each in process CPU time, the min over
+``--repeats`` (>= 5) of the mean of a batch of calls: the contact stage without walls
+(``contacts.stage.loads``, jitted, at a fixed state: the list is not rebuilt), the wall stage
+alone (``walls.wall_forces`` / ``walls.wall_forces_compact``) and the full step
+(``engine.advance`` of ``--steps`` steps from rest).  Writes
+``benchmarks/results/contact_stage_compact[_tiny].json`` with the 1-minute load average before
+and after each variant.
 """
 from __future__ import annotations
 
@@ -189,6 +204,88 @@ def machine_info():
     }
 
 
+def _cpu_ms(fn, calls, repeats):
+    """min over ``repeats`` of the process CPU ms per call of ``fn`` (a batch of ``calls`` calls)."""
+    fn()  # warm-up (compiles)
+    samples = []
+    for _ in range(repeats):
+        c0 = time.process_time()
+        for _ in range(calls):
+            fn()
+        samples.append(1e3 * (time.process_time() - c0) / calls)
+    return min(samples), statistics.median(samples)
+
+
+def compact_benchmark(n, steps, repeats, calls, out):
+    """Before/after of the compact contact stage (``--compact``); see the module docstring."""
+    import dataclasses
+
+    from bpmjax.contacts import stage as contact_stage
+    from bpmjax.contacts import walls as wall_mod
+
+    x, r, pairs = block(n)
+    dt = 1.3e-7  # s, the dt of contact_stage.json (0.5 x the critical step of this block)
+    rows = []
+    for walls in ("far", "touching", "pressed"):
+        base = build_model(x, r, pairs, contacts=True, n_walls=2, max_speed=2.0, precision="float32", breakage="hard")
+        spec = base.spec
+        gap = {"far": 1.0, "touching": -0.005 * float(r.max()), "pressed": -0.05 * float(r.max())}[walls]  # m
+        lo, hi = x[:, 2].min() - r.max() - gap, x[:, 2].max() + r.max() + gap
+        wp = make_wall_params(spec, [
+            dict(point=[0, 0, lo], normal=[0, 0, 1], youngs_modulus=E_CONTACT, poisson=NU_CONTACT, friction=FRICTION),
+            dict(point=[0, 0, hi], normal=[0, 0, -1], youngs_modulus=E_CONTACT, poisson=NU_CONTACT, friction=FRICTION)])
+        params = make_params(spec, beam_youngs_modulus=E_BEAM, dt=dt, walls=wp,
+                             contact=make_contact_params(spec, E_CONTACT, NU_CONTACT, RESTITUTION, FRICTION))
+        for compact in (False, True):
+            load0 = os.getloadavg()[0]
+            cspec = dataclasses.replace(spec.contacts, compact=compact)
+            model = dataclasses.replace(base, spec=dataclasses.replace(spec, contacts=cspec))
+            state = jax.jit(engine.init)(model, params, x)
+            jax.block_until_ready(state)
+            mass, _ = engine.particle_mass(params, model.topology)
+            pairs_only = dataclasses.replace(model, spec=dataclasses.replace(model.spec, n_walls=0))
+            stage_fn = jax.jit(contact_stage.loads)
+            args = (params, state.contact, state.wall_position, state.position, state.velocity,
+                    state.angular_velocity, mass, state.damage)
+            if compact:
+                k = model.spec.contacts.neighbours.wall_slots
+                wall_fn = jax.jit(lambda *a: wall_mod.wall_forces_compact(*a, capacity=k)[:5])
+            else:
+                wall_fn = jax.jit(wall_mod.wall_forces)
+            wargs = (state.wall_position, params.walls, state.position, state.velocity, state.angular_velocity,
+                     model.topology.radius, mass, state.contact.wall_history, params.dt, params.contact)
+            stage_min, stage_med = _cpu_ms(lambda: jax.block_until_ready(stage_fn(pairs_only, *args)), calls, repeats)
+            wall_min, wall_med = _cpu_ms(lambda: jax.block_until_ready(wall_fn(*wargs)), calls, repeats)
+            compiled = engine.advance.lower(model, params, state, steps).compile()
+            step_min, step_med = _cpu_ms(lambda: jax.block_until_ready(compiled(model, params, state)), 1, repeats)
+            final, meas = compiled(model, params, state)
+            xz = np.asarray(state.position)[:, 2]
+            touching = int(np.sum(r - (xz - lo) > 0) + np.sum(r - (hi - xz) > 0))
+            f, _, cs, _, reaction, err = stage_fn(model, *args)
+            row = dict(walls=walls, path="compact" if compact else "previous (compact=False)", n_particles=len(r),
+                       n_beams=int(len(pairs)), pair_slots=model.spec.contacts.neighbours.capacity,
+                       pairs_in_list=int(state.contact.neighbours.n_pairs),
+                       candidate_slots=model.spec.contacts.neighbours.candidate_slots,
+                       wall_slots=model.spec.contacts.neighbours.wall_slots,
+                       sphere_wall_contacts_at_start=touching,
+                       contact_stage_ms_min=stage_min, contact_stage_ms_median=stage_med,
+                       wall_stage_ms_min=wall_min, wall_stage_ms_median=wall_med,
+                       step_ms_min=step_min / steps, step_ms_median=step_med / steps,
+                       steps_per_call=steps, stage_calls_per_repeat=calls, repeats=repeats,
+                       wall_reaction_z_N=np.asarray(reaction)[:, 2].tolist(), error_bits=int(final.error) | int(err),
+                       broken_beams_end=float(np.asarray(meas.broken)[-1]),
+                       load_average_1min={"start": load0, "end": os.getloadavg()[0]})
+            rows.append(row)
+            print(f"walls {walls:8} {row['path']:25} contact stage {stage_min:7.3f} ms  wall stage {wall_min:7.3f} ms  "
+                  f"step {row['step_ms_min']:7.3f} ms  (min of {repeats}, CPU time; load {load0:.2f})", flush=True)
+    result = {"benchmark": "contact_stage_compact", "precision": "float32", "dt_s": dt, "machine": machine_info(),
+              "timing": "process CPU time (all threads), min over repeats of the mean of a batch of calls",
+              "results": rows}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {out}")
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tiny", action="store_true", help="smoke run: 7^3 = 343 particles, 2 repeats")
@@ -198,7 +295,15 @@ def main():
     parser.add_argument("--speed", type=float, default=1.0, help="m/s, closing speed of the top/bottom faces")
     parser.add_argument("--out", type=Path, default=None,
                         help="output directory, or a .json path (default benchmarks/results/contact_stage[_tiny].json)")
+    parser.add_argument("--compact", action="store_true",
+                        help="before/after of the compact contact stage on the block at rest (see the docstring)")
     args = parser.parse_args()
+    if args.compact:
+        n, steps, repeats = (7, 5, 2) if args.tiny else (args.n, min(args.steps, 20), max(args.repeats, 5))
+        name = "contact_stage_compact_tiny.json" if args.tiny else "contact_stage_compact.json"
+        out = args.out or (Path(__file__).parent / "results" / name)
+        compact_benchmark(n, steps, repeats, 3 if args.tiny else 10, out if out.suffix == ".json" else out / name)
+        return
     n, steps, repeats = (7, 20, 2) if args.tiny else (args.n, args.steps, args.repeats)
     name = "contact_stage_tiny.json" if args.tiny else "contact_stage.json"
     out = args.out or (Path(__file__).parent / "results" / name)

@@ -231,6 +231,12 @@ def _find_pairs(sorted_pairs, query):
     return clipped, found
 
 
+def find_pairs(sorted_pairs, query):
+    """(position (Q,) int32 clipped to [0, K-1], found (Q,) bool) of ``query`` rows (Q, 2)
+    in ``sorted_pairs`` (K, 2), lexicographically sorted (:func:`sort_pairs`)."""
+    return _find_pairs(sorted_pairs, query)
+
+
 def remap_history(old_pairs, old_history, new_pairs, n: int):
     """Carry tangential history across a pair-list rebuild.
 
@@ -248,6 +254,10 @@ def remap_history(old_pairs, old_history, new_pairs, n: int):
 
 def bonded_mask(pairs, beam_keys_sorted, beam_sorted_index, beam_intact):
     """(C,) bool: which candidate pairs are joined by an intact beam.
+
+    The contact stage no longer searches every step: ``neighbours.assign_bonds``
+    records each slot's beam once per list build; this search is kept for the
+    reference path (``ContactSpec(compact=False)``) and for tests.
 
     pairs (C, 2) int32 (i < j, padded with N).  beam_keys_sorted (B, 2) int32,
     the beams' (i, j) rows, i < j, in lexicographic order, and beam_sorted_index

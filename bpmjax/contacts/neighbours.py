@@ -34,7 +34,16 @@ Overflow bits (``NeighbourList.overflow``, int32, sticky across updates):
 :data:`PAIR_OVERFLOW` more candidate pairs than ``capacity``;
 :data:`CELL_OVERFLOW` a cell holds more than ``cell_capacity`` particles;
 :data:`CELL_TOO_SMALL` ``2*max(r) + skin`` exceeds ``cell_size`` (radii grew:
-allocate again).  :func:`overflow_message` turns a code into words.
+allocate again); :data:`CANDIDATE_OVERFLOW` more contact candidates (slots with no
+intact beam) than ``candidate_capacity``; :data:`WALL_OVERFLOW` more touching
+sphere-wall pairs than ``wall_capacity`` (both set by ``bpmjax.contacts.stage``).
+:func:`overflow_message` turns a code into words.
+
+Bonds per slot: ``NeighbourList.bond`` holds, for each slot, the index of the beam
+that joins its pair (or -1).  :func:`build` does not know the beams; it marks the
+list ``stale`` and :func:`assign_bonds` (called by the contact stage once after
+each build, under ``lax.cond``) fills ``bond`` by a binary search over the sorted
+beam keys, so the step itself never searches.
 """
 from __future__ import annotations
 
@@ -47,11 +56,14 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.spatial import cKDTree
 
+from bpmjax.contacts.hertz import find_pairs
 from bpmjax.core.errors import InputError
 
 PAIR_OVERFLOW = 1
 CELL_OVERFLOW = 2
 CELL_TOO_SMALL = 4
+CANDIDATE_OVERFLOW = 8
+WALL_OVERFLOW = 16
 
 # |cell index| is clipped here before the int32 cast (folding makes the value irrelevant)
 _CELL_INDEX_LIMIT = 2**30
@@ -82,6 +94,11 @@ class NeighbourSpec:
     (any member needs a rebuild -> all rebuild, which is exact: a list may always be
     rebuilt early) keeps the ``cond``.  The vmap must then be called with
     ``axis_name=batch_axis`` (``calibrate.sweep`` does).
+    candidate_capacity: slots of the compact list of contact candidates (pairs with no
+    intact beam) that the contact stage evaluates each step (None: a quarter of
+    ``capacity``, see :attr:`candidate_slots`).  wall_capacity: touching sphere-wall
+    pairs per wall evaluated each step (None: see :attr:`wall_slots`).  Both are
+    grown by :func:`reallocate` after a :data:`CANDIDATE_OVERFLOW` / :data:`WALL_OVERFLOW`.
     """
 
     n_particles: int
@@ -92,12 +109,28 @@ class NeighbourSpec:
     cell_capacity: int
     skin: float
     batch_axis: str | None = None
+    candidate_capacity: int | None = None
+    wall_capacity: int | None = None
 
     def __post_init__(self):
         if min(self.grid) < 3 or len(self.grid) != 3:
             raise ValueError(f"grid needs 3 dimensions of at least 3 cells, got {self.grid}")
         if self.capacity < 1 or self.cell_capacity < 1 or not self.cell_size > 0:
             raise ValueError(f"capacities and cell_size must be positive: {self}")
+
+    @property
+    def candidate_slots(self) -> int:
+        """Static size of the compact candidate list: ``candidate_capacity`` (default
+        ``ceil(capacity/4)``), never more than ``capacity`` (then it cannot overflow)."""
+        k = math.ceil(self.capacity / 4) if self.candidate_capacity is None else self.candidate_capacity
+        return int(min(max(k, 1), self.capacity))
+
+    @property
+    def wall_slots(self) -> int:
+        """Static size of the touching-sphere list of each wall: ``wall_capacity`` (default
+        ``ceil(3 N^(2/3))``, twice a face layer of a compact specimen, with headroom), at most N."""
+        k = math.ceil(3.0 * self.n_particles ** (2.0 / 3.0)) if self.wall_capacity is None else self.wall_capacity
+        return int(min(max(k, 1), self.n_particles))
 
     @property
     def n_cells(self) -> int:
@@ -113,6 +146,10 @@ class NeighbourList(NamedTuple):
     overflow: () int32 bitmask (see module docstring); 0 means the list is exact.
     n_pairs: () int32, candidate pairs found at the last build (may exceed C).
     rebuilds: () int32, rebuilds done by :func:`update` since :func:`build`.
+    bond: (C,) int32, the beam joining each slot's pair, or -1 (valid once ``stale`` is False).
+    stale: () bool, True from :func:`build` until :func:`assign_bonds` fills ``bond``.
+    n_candidates: () int32, most contact candidates seen in one step (for :func:`reallocate`).
+    n_wall_contacts: () int32, most touching spheres of one wall seen in one step.
     """
 
     pairs: jax.Array
@@ -120,6 +157,10 @@ class NeighbourList(NamedTuple):
     overflow: jax.Array
     n_pairs: jax.Array
     rebuilds: jax.Array
+    bond: jax.Array
+    stale: jax.Array
+    n_candidates: jax.Array
+    n_wall_contacts: jax.Array
 
     @property
     def did_overflow(self) -> jax.Array:
@@ -137,6 +178,10 @@ def overflow_message(code: int) -> str:
         reasons.append("a cell holds more particles than cell_capacity")
     if code & CELL_TOO_SMALL:
         reasons.append("2*max(radius) + skin exceeds cell_size; call allocate() again")
+    if code & CANDIDATE_OVERFLOW:
+        reasons.append("more contact candidates (pairs without an intact beam) than candidate_capacity")
+    if code & WALL_OVERFLOW:
+        reasons.append("more spheres touching a wall than wall_capacity")
     return "; ".join(reasons)
 
 
@@ -209,18 +254,23 @@ def reallocate(spec: NeighbourSpec, factor: float = 2.0,
                nl: NeighbourList | None = None) -> NeighbourSpec:
     """A larger spec after an overflow (host side).
 
-    Without ``nl`` both the pair and the cell capacity grow by ``factor``.  With
+    Without ``nl`` every capacity (pair, cell, candidate, wall) grows by ``factor``.  With
     the overflowed ``nl`` (possibly batched by ``vmap``) only what overflowed
-    grows, the pair capacity to at least ``factor * n_pairs``.  A
-    :data:`CELL_TOO_SMALL` overflow cannot be fixed here and raises.
+    grows, the pair capacity to at least ``factor * n_pairs``, the candidate
+    capacity to at least ``factor * n_candidates`` and the wall capacity to at least
+    ``factor * n_wall_contacts``.  A :data:`CELL_TOO_SMALL` overflow cannot be fixed
+    here and raises.
     """
     if factor <= 1:
         raise ValueError(f"factor must exceed 1, got {factor}")
     if nl is None:
-        code, n_found = PAIR_OVERFLOW | CELL_OVERFLOW, 0
+        code, n_found = PAIR_OVERFLOW | CELL_OVERFLOW | CANDIDATE_OVERFLOW | WALL_OVERFLOW, 0
+        n_cand = n_wall = 0
     else:
         code = int(np.bitwise_or.reduce(np.asarray(nl.overflow).ravel()))
         n_found = int(np.max(np.asarray(nl.n_pairs)))
+        n_cand = int(np.max(np.asarray(nl.n_candidates)))
+        n_wall = int(np.max(np.asarray(nl.n_wall_contacts)))
     if code & CELL_TOO_SMALL:
         raise ValueError("neighbour list: " + overflow_message(CELL_TOO_SMALL))
     capacity, cell_capacity = spec.capacity, spec.cell_capacity
@@ -228,7 +278,13 @@ def reallocate(spec: NeighbourSpec, factor: float = 2.0,
         capacity = max(math.ceil(factor * capacity), math.ceil(factor * n_found))
     if code & CELL_OVERFLOW:
         cell_capacity = math.ceil(factor * cell_capacity)
-    return dataclasses.replace(spec, capacity=capacity, cell_capacity=cell_capacity)
+    candidates, walls = spec.candidate_capacity, spec.wall_capacity
+    if code & CANDIDATE_OVERFLOW:
+        candidates = min(max(math.ceil(factor * spec.candidate_slots), math.ceil(factor * n_cand)), capacity)
+    if code & WALL_OVERFLOW:
+        walls = min(max(math.ceil(factor * spec.wall_slots), math.ceil(factor * n_wall)), spec.n_particles)
+    return dataclasses.replace(spec, capacity=capacity, cell_capacity=cell_capacity,
+                               candidate_capacity=candidates, wall_capacity=walls)
 
 
 def _folded_cells(spec: NeighbourSpec, positions):
@@ -295,6 +351,10 @@ def build(spec: NeighbourSpec, positions, radii) -> NeighbourList:
             overflow=overflow.astype(jnp.int32),
             n_pairs=n_pairs,
             rebuilds=jnp.zeros((), jnp.int32),
+            bond=jnp.full((spec.capacity,), -1, jnp.int32),
+            stale=jnp.ones((), bool),
+            n_candidates=jnp.zeros((), jnp.int32),
+            n_wall_contacts=jnp.zeros((), jnp.int32),
         )
 
 
@@ -322,6 +382,24 @@ def update(spec: NeighbourSpec, nl: NeighbourList, positions, radii) -> Neighbou
         def rebuild(old):
             new = build(spec, positions, radii)
             return new._replace(overflow=new.overflow | old.overflow,
-                                rebuilds=old.rebuilds + 1)
+                                rebuilds=old.rebuilds + 1,
+                                n_candidates=old.n_candidates,
+                                n_wall_contacts=old.n_wall_contacts)
 
         return jax.lax.cond(needs_rebuild(spec, nl, positions), rebuild, lambda old: old, nl)
+
+
+def assign_bonds(nl: NeighbourList, beam_keys_sorted, beam_sorted_index) -> NeighbourList:
+    """``nl`` with ``bond`` filled (the beam of each slot's pair, or -1) and ``stale`` cleared.
+
+    beam_keys_sorted (B, 2) int32 and beam_sorted_index (B,) int32: the beams' (i, j)
+    rows in lexicographic order and their beam indices (``hertz.sort_pairs``); None or
+    B = 0: no beams.  Padding slots get -1.
+    """
+    with jax.named_scope("neighbour_bonds"):
+        if beam_keys_sorted is None or beam_keys_sorted.shape[0] == 0:
+            bond = jnp.full(nl.pairs.shape[:1], -1, jnp.int32)
+        else:
+            pos, found = find_pairs(beam_keys_sorted, nl.pairs)
+            bond = jnp.where(found, beam_sorted_index[pos], -1).astype(jnp.int32)
+        return nl._replace(bond=bond, stale=jnp.zeros((), bool))

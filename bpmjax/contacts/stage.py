@@ -5,6 +5,28 @@ particle moved more than half the skin; tangential history remapped by pair on a
 rebuild), drop the pairs joined by an intact beam, evaluate Hertz–Mindlin pairs
 and sphere–wall contacts.  The stage is traced only when the spec has contacts
 or walls, so a beams-only scene compiles no contact search at all.
+
+Contacts only where they can load (``ContactSpec.compact``, the default):
+
+- after each build the list records the beam of every slot
+  (``neighbours.assign_bonds``, one binary search per build, not per step); a slot
+  is a contact candidate iff it holds a pair and has no beam or a broken one
+  (``not damage < 0.5``, the rule of the search it replaces);
+- the candidates are compacted, in slot order, into a list of
+  ``NeighbourSpec.candidate_slots`` and the Hertz law runs on it alone, not at all
+  (``lax.cond``) when there is none.  More candidates than slots set
+  ``neighbours.CANDIDATE_OVERFLOW`` in the list's overflow bits, reported as
+  ``Error.NEIGHBOUR_OVERFLOW``: the host grows the capacity and reruns the chunk;
+- with a neighbour list, sphere-wall contacts run on the spheres that overlap a wall
+  at this step (``walls.wall_forces_compact``; ``NeighbourSpec.wall_slots`` per wall,
+  ``neighbours.WALL_OVERFLOW`` likewise).  The touch test is made every step on every
+  sphere (a dot product), so a moving wall needs no reach margin or rebuild rule.
+
+Tangential history stays per slot (and per sphere-wall pair) as before: a slot that is
+not evaluated keeps its history, which is zero (a pair's history is only non-zero
+while it touches as a candidate, and a slot never turns from candidate to bonded).
+``compact=False`` is the previous path (every slot, a binary search per step), kept
+as the reference of the tests and benchmarks.
 """
 from __future__ import annotations
 
@@ -15,9 +37,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bpmjax.contacts import hertz, neighbours
+from bpmjax.contacts import hertz, neighbours, walls
 from bpmjax.contacts.hertz import ContactParams
-from bpmjax.contacts.walls import WallParams, wall_forces
+from bpmjax.contacts.walls import WallParams
 from bpmjax.core.errors import Error
 
 
@@ -28,6 +50,7 @@ class ContactSpec:
     neighbours: neighbours.NeighbourSpec | None
     max_speed: float = 1.0  # m/s, fastest expected impact (time-step estimate)
     steps_per_contact: float = 20.0  # steps that must resolve the fastest Hertz impact
+    compact: bool = True  # evaluate contacts on candidates only (False: every slot, the reference path)
 
 
 class ContactState(NamedTuple):
@@ -49,10 +72,24 @@ def init_state(spec, position, radii, n_walls: int):
 
 
 def resize(spec, state: ContactState, position, radii) -> ContactState:
-    """Rebuild the list for a (re)allocated spec at ``position``, keeping history by pair."""
+    """Rebuild the list for a (re)allocated spec at ``position``, keeping history by pair.
+
+    When the pair capacity is unchanged (the growth was of the cell, candidate or wall
+    capacity) and the list did not overflow, the list is exact as it is and is kept,
+    so the rerun chunk is the same arithmetic as a run that had the room from the start.
+    """
     nspec = spec.contacts.neighbours
-    new = neighbours.build(nspec, position, radii)
-    hist = hertz.remap_history(state.neighbours.pairs, state.history, new.pairs, spec.n_particles)
+    old = state.neighbours
+
+    def rebuild(_):
+        new = neighbours.build(nspec, position, radii)
+        hist = hertz.remap_history(old.pairs, state.history, new.pairs, spec.n_particles)
+        return new, hist
+
+    if old.pairs.shape[0] != nspec.capacity:
+        new, hist = rebuild(None)
+    else:
+        new, hist = jax.lax.cond(old.overflow == 0, lambda _: (old, state.history), rebuild, None)
     return state._replace(neighbours=new, history=hist)
 
 
@@ -67,6 +104,7 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
     error = jnp.zeros((), jnp.int32)
     reaction = jnp.zeros((spec.n_walls, 3), dtype)
     cspec = spec.contacts
+    nl = None
     if cspec is not None and cspec.neighbours is not None:
         nspec = cspec.neighbours
         old = cstate.neighbours
@@ -78,23 +116,88 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
             cstate.history,
         )
         valid = nl.pairs[:, 0] < n
-        if spec.n_beams:
-            intact = damage < 0.5
-            bonded = hertz.bonded_mask(nl.pairs, topo.beam_sorted_pairs, topo.beam_sorted_index, intact)
-            active = valid & ~bonded
-        else:
-            active = valid
-        f, t, history, e = hertz.contact_forces(nl.pairs, active, x, v, w, topo.radius, mass, history, params.contact, params.dt)
+        if not cspec.compact:  # the reference path: every slot, a binary search per step
+            if spec.n_beams:
+                intact = damage < 0.5
+                bonded = hertz.bonded_mask(nl.pairs, topo.beam_sorted_pairs, topo.beam_sorted_index, intact)
+                active = valid & ~bonded
+            else:
+                active = valid
+            f, t, history, e = hertz.contact_forces(nl.pairs, active, x, v, w, topo.radius, mass, history,
+                                                    params.contact, params.dt)
+        elif spec.n_beams:
+            nl = jax.lax.cond(
+                neighbours.shared_decision(nspec, nl.stale),
+                lambda lst: neighbours.assign_bonds(lst, topo.beam_sorted_pairs, topo.beam_sorted_index),
+                lambda lst: lst,
+                nl,
+            )
+            f, t, history, e, nl = _candidate_contacts(nspec, nl, valid, x, v, w, topo.radius, mass, history,
+                                                       params, damage)
+        else:  # no beams: every pair in the list is a candidate, no compaction to make
+            nl = nl._replace(stale=jnp.zeros((), bool))
+            f, t, history, e = jax.lax.cond(
+                neighbours.shared_decision(nspec, nl.n_pairs > 0),
+                lambda h: hertz.contact_forces(nl.pairs, valid, x, v, w, topo.radius, mass, h, params.contact,
+                                               params.dt),
+                lambda h: (jnp.zeros((n, 3), dtype), jnp.zeros((n, 3), dtype), h, jnp.zeros((), dtype)),
+                history,
+            )
         force, torque, energy = force + f, torque + t, energy + e
-        error = jnp.where(nl.overflow != 0, int(Error.NEIGHBOUR_OVERFLOW), 0).astype(jnp.int32)
-        cstate = cstate._replace(neighbours=nl, history=history)
+        cstate = cstate._replace(history=history)
     if spec.n_walls:
-        f, t, reaction, wh, e = wall_forces(
-            wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt, params.contact
-        )
+        if nl is not None and cspec.compact:
+            nspec = cspec.neighbours
+            f, t, reaction, wh, e, count = walls.wall_forces_compact(
+                wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt,
+                params.contact, nspec.wall_slots, share=lambda flag: neighbours.shared_decision(nspec, flag))
+            most = jnp.max(count)
+            nl = nl._replace(
+                overflow=nl.overflow | jnp.where(most > nspec.wall_slots, neighbours.WALL_OVERFLOW, 0).astype(jnp.int32),
+                n_wall_contacts=jnp.maximum(nl.n_wall_contacts, most))
+        else:
+            f, t, reaction, wh, e = walls.wall_forces(
+                wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt, params.contact
+            )
         force, torque, energy = force + f, torque + t, energy + e
         cstate = cstate._replace(wall_history=wh)
+    if nl is not None:
+        error = jnp.where(nl.overflow != 0, int(Error.NEIGHBOUR_OVERFLOW), 0).astype(jnp.int32)
+        cstate = cstate._replace(neighbours=nl)
     return force, torque, cstate, energy, reaction, error
+
+
+def _candidate_contacts(nspec, nl, valid, x, v, w, radii, mass, history, params, damage):
+    """Hertz-Mindlin loads of the candidate slots (no intact beam), compacted; (f, t, history, e, nl)."""
+    with jax.named_scope("contact_candidates"):
+        n = x.shape[0]
+        dtype = x.dtype
+        capacity = nl.pairs.shape[0]
+        k = nspec.candidate_slots
+        bond = nl.bond
+        intact = (bond >= 0) & (damage[jnp.maximum(bond, 0)] < 0.5)
+        candidate = valid & ~intact
+        count = jnp.sum(candidate, dtype=jnp.int32)
+        nl = nl._replace(
+            overflow=nl.overflow | jnp.where(count > k, neighbours.CANDIDATE_OVERFLOW, 0).astype(jnp.int32),
+            n_candidates=jnp.maximum(nl.n_candidates, count))
+
+        def evaluate(h):
+            # slot indices of the candidates in slot order, padded with C (a padding row)
+            slot = jnp.where(candidate, jnp.cumsum(candidate, dtype=jnp.int32) - 1, k)
+            index = jnp.full((k,), capacity, jnp.int32).at[slot].set(
+                jnp.arange(capacity, dtype=jnp.int32), mode="drop")
+            pairs = jnp.concatenate([nl.pairs, jnp.full((1, 2), n, jnp.int32)])[index]
+            old = jnp.concatenate([h, jnp.zeros((1, 3), h.dtype)])[index]
+            f, t, new, e = hertz.contact_forces(pairs, index < capacity, x, v, w, radii, mass, old,
+                                                params.contact, params.dt)
+            return f, t, h.at[index].set(new, mode="drop"), e
+
+        def skip(h):
+            return jnp.zeros((n, 3), dtype), jnp.zeros((n, 3), dtype), h, jnp.zeros((), dtype)
+
+        f, t, history, e = jax.lax.cond(neighbours.shared_decision(nspec, count > 0), evaluate, skip, history)
+        return f, t, history, e, nl
 
 
 def critical_time_step(model, params, state):

@@ -7,7 +7,10 @@ Each wall is the half-space behind the plane through ``point`` with unit
 distance ``s`` from the plane overlaps it by ``R_i - s`` (a centre behind the
 plane is still pushed out).  Walls do not rotate; the contact point moves with
 the wall velocity and lies a lever ``R_i - delta/2`` from the centre, as for
-pairs.  Every (sphere, wall) combination is evaluated densely: W is small.
+pairs.  :func:`wall_forces` evaluates every (sphere, wall) combination densely;
+:func:`wall_forces_compact` (what the contact stage uses with a neighbour list) tests
+every combination for overlap (one dot product) and runs the law on the touching
+spheres only, with the same arithmetic and the same result.
 """
 from __future__ import annotations
 
@@ -81,3 +84,87 @@ def wall_forces(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, h
         torque = -jnp.sum(jnp.cross(lever[..., None] * normal, load.tangential), axis=1)
         reaction = jnp.sum(load.force, axis=0)
         return force, torque, reaction, load.history, jnp.sum(load.energy)
+
+
+def touching_lists(touch, capacity: int):
+    """Compact per-wall lists of the spheres that touch, in particle order.
+
+    touch (N, W) bool.  Returns ``index`` (W, capacity) int32, padded with N, and
+    ``count`` (W,) int32, the touching spheres of each wall (the list holds the first
+    ``capacity``: ``count > capacity`` is an overflow).
+    """
+    n = touch.shape[0]
+    t = touch.T
+    slot = jnp.where(t, jnp.cumsum(t, axis=1, dtype=jnp.int32) - 1, capacity)
+    rows = jnp.broadcast_to(jnp.arange(t.shape[0], dtype=jnp.int32)[:, None], t.shape)
+    ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], t.shape)
+    index = jnp.full((t.shape[0], capacity), n, jnp.int32).at[rows, slot].set(ids, mode="drop")
+    return index, jnp.sum(t, axis=1, dtype=jnp.int32)
+
+
+def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, history, dt,
+                        params: ContactParams, capacity: int, share=None):
+    """:func:`wall_forces`, with the law evaluated only on the spheres that touch a wall.
+
+    The signed distances (N, W) are computed for every sphere (cheap); the spheres that
+    overlap a wall are compacted into per-wall lists of ``capacity`` slots
+    (:func:`touching_lists`) and the Hertz-Mindlin law runs on those alone, under
+    ``lax.cond``: not at all when nothing touches.  Every other sphere-wall pair gives
+    zero load and zero history, exactly as in :func:`wall_forces` (the touch test is the
+    same arithmetic on the same overlap).  ``share``: a function that turns the "anything
+    touches" flag into the decision taken (e.g. or'ed over a vmap axis); None: as is.
+
+    Returns ``(force, torque, reaction, new_history, energy, count)``, the first five as
+    :func:`wall_forces`, and ``count`` (W,) int32, the spheres touching each wall
+    (``count > capacity``: overflow, the loads are incomplete).
+    """
+    with jax.named_scope("wall_contacts"):
+        n, n_walls = x.shape[0], history.shape[1]
+        dtype = x.dtype
+        wall_normal = wall_params.normal.astype(dtype)
+        plane_offset = jnp.sum(wall_point_now.astype(dtype) * wall_normal, axis=-1)
+        signed_distance = x @ wall_normal.T - plane_offset[None, :]  # (N, W)
+        overlap = radii[:, None] - signed_distance
+        touch = overlap > 0
+        decide = jnp.any(touch)
+        if share is not None:
+            decide = share(decide)
+
+        def evaluate(history):
+            index, _ = touching_lists(touch, capacity)  # (W, K)
+            valid = index < n
+            pc = jnp.minimum(index, n - 1)
+            ov = jnp.take_along_axis(overlap.T, pc, axis=1)
+            lever = radii[pc] - 0.5 * ov
+            normal = jnp.broadcast_to(-wall_normal[:, None, :], pc.shape + (3,))  # sphere -> wall
+            contact_velocity = (wall_params.velocity.astype(dtype)[:, None, :] - v[pc]
+                                - jnp.cross(lever[..., None] * w[pc], normal))
+
+            def at(value):
+                value = jnp.asarray(value).astype(dtype)
+                return value if value.ndim == 0 else value[pc]
+
+            e_star, g_star = effective_moduli(
+                at(params.youngs_modulus), at(params.poisson),
+                wall_params.youngs_modulus.astype(dtype)[:, None],
+                wall_params.poisson.astype(dtype)[:, None])
+            rows = jnp.broadcast_to(jnp.arange(n_walls, dtype=jnp.int32)[:, None], pc.shape)
+            old = history[pc, rows]  # (W, K, 3)
+            load = hertz_mindlin_law(
+                normal, ov, contact_velocity, old, valid,
+                e_star, g_star, radii[pc], mass[pc], at(params.restitution),
+                wall_params.friction.astype(dtype)[:, None], dt)
+            torque_rows = -jnp.cross(lever[..., None] * normal, load.tangential)
+            both = jnp.concatenate([-load.force, torque_rows], axis=-1).reshape(-1, 6)
+            loads = jax.ops.segment_sum(both, index.reshape(-1), num_segments=n + 1)[:n]
+            new_history = (jnp.zeros((n + 1, n_walls, 3), dtype)
+                           .at[index, rows].set(load.history, mode="drop")[:n])
+            return (loads[:, :3], loads[:, 3:], jnp.sum(load.force, axis=1), new_history,
+                    jnp.sum(load.energy))
+
+        def skip(history):
+            zeros = jnp.zeros((n, 3), dtype)
+            return zeros, zeros, jnp.zeros((n_walls, 3), dtype), jnp.zeros_like(history), jnp.zeros((), dtype)
+
+        force, torque, reaction, new_history, energy = jax.lax.cond(decide, evaluate, skip, history)
+        return force, torque, reaction, new_history, energy, jnp.sum(touch, axis=0, dtype=jnp.int32)
