@@ -14,8 +14,8 @@ wall history are compared bit for bit; the total contact energy and the wall rea
 over another set of terms, compared to 1e-13 relative.  Over a run, inside ``lax.scan``, XLA
 fuses the two programs differently and the trajectories part by an ulp now and then (seen:
 3 of 375 coordinates by 4e-16 relative after 600 steps), which the collisions then amplify, so
-the runs are compared to 1e-9 of each quantity's largest magnitude (the differences seen are
-1e-13 and below).  float64 (conftest).
+the runs are compared to 1e-9 of each quantity's largest magnitude (the differences seen in a
+2000-step exploratory run of such a block: 1e-12 relative and below).  float64 (conftest).
 """
 import dataclasses
 
