@@ -101,4 +101,5 @@ def test_benchmark_tiny_run(script, smoke_runs):
 
 def test_discovery_finds_the_benchmarks():
     assert {"bench_engine", "bench_scaling", "bench_gradient", "bench_terms", "bench_speed_error"} <= set(SCRIPTS)
+    assert "bench_beam_loads" in SCRIPTS and "bench_beam_loads" not in SLOW  # tiny: 25 s alone at load ~4
     assert "lammps_export" not in SCRIPTS or "--tiny" in (BENCH / "lammps_export.py").read_text()
