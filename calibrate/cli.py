@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
             "default specimen. Outputs in DIR: params.json, summary.json (status; target / achieved / error of the "
             "best quasi-static hard-breakage check), history.csv, fit.png, calibrated.toml, specimen.h5, and the "
             "fit's records for --resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes "
-            "about 11 minutes on 2 CPU cores."
+            "about 2 minutes on 2 CPU cores."
         ),
         epilog=(
             "Exit codes: 0 every reachable target met; 2 bad input (the message names the file, key or line); 3 a "

@@ -99,7 +99,7 @@ def test_the_set_up_test_command_is_what_ci_runs():
 
 
 def test_the_main_job_command_parses():
-    """The fit takes 11 minutes: its command line is parsed by bpmjax-calibrate's own parser, with the
+    """The fit takes minutes: its command line is parsed by bpmjax-calibrate's own parser, with the
     --resume and --overwrite the README names, and its install step names an extra that exists."""
     install, _ = set_up_lines()
     venv, pip, fit = (part.strip() for part in install.split("&&"))
@@ -132,7 +132,7 @@ def test_named_subcommand_exists(line):
 
 @pytest.mark.parametrize("line", [c for c in COMMANDS if len(c.split()) > 2])
 def test_command_example_parses(line):
-    # `bpmjax ucs --config runs/calibration/calibrated.toml` needs the fit's output (11 minutes): parsed only;
+    # `bpmjax ucs --config runs/calibration/calibrated.toml` needs the fit's output (minutes): parsed only;
     # that a fit's calibrated.toml loads as a UCS config is tests/test_calibrate.py's (a stand-in fit)
     args = parse(line)
     assert args.command == shlex.split(line)[1]
