@@ -222,19 +222,14 @@ def _lex_searchsorted(sorted_pairs, query):
     return lo
 
 
-def _find_pairs(sorted_pairs, query):
-    """(position (Q,) int32 clipped to [0, K-1], found (Q,) bool) of query rows."""
+def find_pairs(sorted_pairs, query):
+    """(position (Q,) int32 clipped to [0, K-1], found (Q,) bool) of ``query`` rows (Q, 2)
+    in ``sorted_pairs`` (K, 2), lexicographically sorted (:func:`sort_pairs`)."""
     k = sorted_pairs.shape[0]
     pos = _lex_searchsorted(sorted_pairs, query)
     clipped = jnp.minimum(pos, k - 1)
     found = (pos < k) & jnp.all(sorted_pairs[clipped] == query, axis=-1)
     return clipped, found
-
-
-def find_pairs(sorted_pairs, query):
-    """(position (Q,) int32 clipped to [0, K-1], found (Q,) bool) of ``query`` rows (Q, 2)
-    in ``sorted_pairs`` (K, 2), lexicographically sorted (:func:`sort_pairs`)."""
-    return _find_pairs(sorted_pairs, query)
 
 
 def remap_history(old_pairs, old_history, new_pairs, n: int):
@@ -247,7 +242,7 @@ def remap_history(old_pairs, old_history, new_pairs, n: int):
     if old_pairs.shape[0] == 0:
         return jnp.zeros((new_pairs.shape[0], 3), old_history.dtype)
     sorted_old, order = sort_pairs(old_pairs)
-    pos, found = _find_pairs(sorted_old, new_pairs)
+    pos, found = find_pairs(sorted_old, new_pairs)
     found = found & (new_pairs[:, 0] < n)
     return jnp.where(found[:, None], old_history[order[pos]], 0.0)
 
@@ -266,7 +261,7 @@ def bonded_mask(pairs, beam_keys_sorted, beam_sorted_index, beam_intact):
     """
     if beam_keys_sorted.shape[0] == 0:
         return jnp.zeros(pairs.shape[0], bool)
-    pos, found = _find_pairs(beam_keys_sorted, pairs)
+    pos, found = find_pairs(beam_keys_sorted, pairs)
     return found & beam_intact[beam_sorted_index[pos]]
 
 

@@ -403,3 +403,11 @@ def assign_bonds(nl: NeighbourList, beam_keys_sorted, beam_sorted_index) -> Neig
             pos, found = find_pairs(beam_keys_sorted, nl.pairs)
             bond = jnp.where(found, beam_sorted_index[pos], -1).astype(jnp.int32)
         return nl._replace(bond=bond, stale=jnp.zeros((), bool))
+
+
+def compact_indices(mask, capacity: int):
+    """The indices where ``mask`` (M,) is true, in order, in a list of ``capacity`` slots padded with M
+    (the first ``capacity`` of them: more than that is an overflow the caller flags)."""
+    m = mask.shape[0]
+    slot = jnp.where(mask, jnp.cumsum(mask, dtype=jnp.int32) - 1, capacity)
+    return jnp.full((capacity,), m, jnp.int32).at[slot].set(jnp.arange(m, dtype=jnp.int32), mode="drop")

@@ -183,10 +183,7 @@ def _candidate_contacts(nspec, nl, valid, x, v, w, radii, mass, history, params,
             n_candidates=jnp.maximum(nl.n_candidates, count))
 
         def evaluate(h):
-            # slot indices of the candidates in slot order, padded with C (a padding row)
-            slot = jnp.where(candidate, jnp.cumsum(candidate, dtype=jnp.int32) - 1, k)
-            index = jnp.full((k,), capacity, jnp.int32).at[slot].set(
-                jnp.arange(capacity, dtype=jnp.int32), mode="drop")
+            index = neighbours.compact_indices(candidate, k)  # candidate slots in order, padded with C (a padding row)
             pairs = jnp.concatenate([nl.pairs, jnp.full((1, 2), n, jnp.int32)])[index]
             old = jnp.concatenate([h, jnp.zeros((1, 3), h.dtype)])[index]
             f, t, new, e = hertz.contact_forces(pairs, index < capacity, x, v, w, radii, mass, old,

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from bpmjax.contacts.hertz import ContactParams, effective_moduli, hertz_mindlin_law
+from bpmjax.contacts.neighbours import compact_indices
 
 
 class WallParams(NamedTuple):
@@ -93,13 +94,8 @@ def touching_lists(touch, capacity: int):
     ``count`` (W,) int32, the touching spheres of each wall (the list holds the first
     ``capacity``: ``count > capacity`` is an overflow).
     """
-    n = touch.shape[0]
-    t = touch.T
-    slot = jnp.where(t, jnp.cumsum(t, axis=1, dtype=jnp.int32) - 1, capacity)
-    rows = jnp.broadcast_to(jnp.arange(t.shape[0], dtype=jnp.int32)[:, None], t.shape)
-    ids = jnp.broadcast_to(jnp.arange(n, dtype=jnp.int32)[None, :], t.shape)
-    index = jnp.full((t.shape[0], capacity), n, jnp.int32).at[rows, slot].set(ids, mode="drop")
-    return index, jnp.sum(t, axis=1, dtype=jnp.int32)
+    index = jax.vmap(compact_indices, in_axes=(0, None))(touch.T, capacity)
+    return index, jnp.sum(touch, axis=0, dtype=jnp.int32)
 
 
 def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, history, dt,
