@@ -177,6 +177,7 @@ def make_params(
     gravity=(0.0, 0.0, 0.0),
     contact=None,
     walls=None,
+    volumetric_stiffness=0.0,
 ) -> Params:
     """Parameters as arrays of the spec's dtype; per-material entries accept a scalar or a list."""
     dt_ = spec.dtype
@@ -213,6 +214,7 @@ def make_params(
         group_torque=group_rows("torque"),
         contact=contact,
         walls=walls,
+        volumetric_stiffness=material_array(volumetric_stiffness, m, "volumetric_stiffness", dt_),
     )
 
 

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bpmjax.core import beams
+from bpmjax.core import beams, volumetric
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import quaternion as quat
 from bpmjax.core.errors import Error
@@ -59,7 +59,7 @@ class InternalLoads(NamedTuple):
     force: Any  # (N,3) N, beams + contacts + walls
     torque: Any  # (N,3) N m
     damage: Any  # (B,) beam damage after this evaluation (breakage applied)
-    beam_energy: Any  # () J
+    beam_energy: Any  # () J, beams + the volumetric term (Spec.volumetric)
     contact_energy: Any  # () J, 0 without contacts
     contact: Any  # contacts.ContactState (updated tangential history), None without contacts
     wall_force: Any  # (W,3) N, reaction on each wall; (0,3) without walls
@@ -90,6 +90,12 @@ def internal_loads(model, params, state, position, quaternion, velocity, angular
             force = jnp.zeros((n, 3), dtype)
             torque = jnp.zeros((n, 3), dtype)
             damage, e_beam = state.damage, jnp.zeros((), dtype)
+    if spec.volumetric and spec.n_beams > 0:
+        with jax.named_scope("volumetric"):
+            # the same weights as the beams' loads: the damage after this evaluation's breakage
+            weight = 1.0 - beams.effective_damage(spec, damage)
+            f_vol, e_vol = volumetric.loads(params, topo, position, weight)
+            force, e_beam = force + f_vol, e_beam + e_vol
     if spec.contacts is None:
         zero = jnp.zeros((), dtype)
         return InternalLoads(force, torque, damage, e_beam, zero, state.contact, jnp.zeros((spec.n_walls, 3), dtype), 0)
@@ -233,11 +239,15 @@ def kinetic_energy(params, topo, state):
 
 @jax.jit
 def energies(model, params, state):
-    """Kinetic (translational + rotational) and beam strain energy of a state (J)."""
+    """Kinetic (translational + rotational) and bond strain energy of a state (J): "beam" holds the
+    beams' energy plus the volumetric term's when the spec has it (as ``Measure.beam_energy``)."""
     spec, topo = model.spec, model.topology
     e_beam = jnp.zeros((), state.position.dtype)
     if spec.n_beams:
-        e_beam = beams.loads(spec, params, topo, state.position, state.quaternion, state.damage)[3]
+        _, _, damage, e_beam = beams.loads(spec, params, topo, state.position, state.quaternion, state.damage)
+        if spec.volumetric:
+            weight = 1.0 - beams.effective_damage(spec, damage)
+            e_beam = e_beam + volumetric.energy(params, topo, state.position, weight)
     return {"kinetic": kinetic_energy(params, topo, state), "beam": e_beam}
 
 

@@ -39,6 +39,7 @@ class Spec:
     n_groups: int = 0
     breakage: str = "hard"  # "hard" | "soft" | "off" | "straight_through" (hard forward, soft gradient)
     twist_in_angle: bool = False  # include torsion in the breakage angle
+    volumetric: bool = False  # the many-body volumetric term per particle (core/volumetric.py)
     disorder: bool = False  # per-beam Weibull factors on the thresholds
     rotation: bool = True  # integrate rotations (False: spheres never rotate)
     gravity: bool = False
@@ -104,6 +105,9 @@ class Params(NamedTuple):
     group_torque: Any  # (G+1,3) N m on each particle of the group
     contact: Any = None  # contacts.hertz.ContactParams or None
     walls: Any = None  # contacts.walls.WallParams or None
+    # (M,) kappa: the volumetric term's bulk stiffness K_v = kappa E_b per particle material (used when
+    # Spec.volumetric; make_params always fills it, 0 by default)
+    volumetric_stiffness: Any = None
 
 
 class State(NamedTuple):
@@ -143,7 +147,7 @@ class Measure(NamedTuple):
 
     time: Any  # () s
     kinetic: Any  # () J, translational + rotational
-    beam_energy: Any  # () J
+    beam_energy: Any  # () J, the bonds' strain energy: beams, plus the volumetric term when Spec.volumetric
     contact_energy: Any  # () J
     broken: Any  # () number of broken beams (hard) / sum of damage (soft)
     group_force: Any  # (G,3) N, sum of internal loads (beams, contacts, walls) on each group

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.sparse.linalg import LinearOperator, eigsh
 
 from bpmjax.contacts import stage as contact_stage
-from bpmjax.core import beams
+from bpmjax.core import beams, volumetric
 from bpmjax.core.engine import particle_mass
 from bpmjax.core.errors import InputError
 
@@ -48,7 +48,8 @@ def _free_dofs(model):
 
 
 def beam_critical_time_step(model, params, state, tol: float = 1e-6) -> float:
-    """2/omega_max of the beam network (s); inf when no beam can vibrate."""
+    """2/omega_max of the beam network (s), the volumetric term included when the spec has it; inf when
+    no beam can vibrate."""
     spec, topo = model.spec, model.topology
     if spec.n_beams == 0:
         return float("inf")
@@ -72,7 +73,10 @@ def beam_critical_time_step(model, params, state, tol: float = 1e-6) -> float:
         dx = z[: 3 * n].reshape(n, 3)
         dr = z[3 * n :].reshape(n, 3)
         kin = beams.kinematics(topo, x0 + dx, q0, dr)
-        return jnp.sum(weight * beams.energies(sec, topo, kin))
+        e = jnp.sum(weight * beams.energies(sec, topo, kin))
+        if spec.volumetric:  # its stiffness adds to the beams' (the step must stay below the joint limit)
+            e = e + volumetric.energy(params, topo, x0 + dx, weight)
+        return e
 
     grad = jax.grad(energy)
 

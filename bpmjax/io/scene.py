@@ -70,6 +70,8 @@ SCHEMA: dict[str, dict[str, tuple[str, Any]]] = {
         "breakage": ("str", "hard"),
         "twist_in_angle": ("bool", False),
         "soft_temperature": ("positive", 0.02),
+        # kappa of the many-body volumetric term, K_v = kappa E_b (docs/physics.md); 0: off, not compiled
+        "volumetric_stiffness": ("material:nonnegative", 0.0),
     },
     "damping": {"local": ("local_damping", 0.0), "viscous": ("nonnegative", 0.0)},
     "contacts": {

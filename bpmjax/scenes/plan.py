@@ -32,7 +32,7 @@ from bpmjax.io.config import MAX_MATERIALS, SceneError
 #: the per-material parameters of a plan and the keys they come from (for messages)
 MATERIAL_KEYS = (("beams", "youngs_modulus"), ("beams", "poisson"), ("beams", "diameter_ratio"),
                  ("beams", "strain_threshold"), ("beams", "angle_threshold"), ("beams", "weibull_modulus"),
-                 ("particles", "density"))
+                 ("beams", "volumetric_stiffness"), ("particles", "density"))
 #: the key behind each parameter array (for messages; walls are [[walls]] of a scene, [platens] of a UCS test)
 _PARAM_KEYS = {
     "beam_youngs_modulus": "[beams] youngs_modulus", "beam_poisson": "[beams] poisson",
@@ -42,6 +42,7 @@ _PARAM_KEYS = {
     "soft_temperature": "[beams] soft_temperature", "gravity": "[simulation] gravity",
     "group_velocity": "[[groups]] velocity", "group_angular_velocity": "[[groups]] angular_velocity",
     "group_force": "[[groups]] force", "group_torque": "[[groups]] torque",
+    "volumetric_stiffness": "[beams] volumetric_stiffness",
 }
 #: the largest skin of the contact list, in largest radii: beyond it every particle is a candidate
 #: of every other (the list grows as N^2) while nothing gets more exact
@@ -56,7 +57,8 @@ class Plan:
     """Everything the builder needs (host side, SI units).
 
     ``beams``: youngs_modulus, poisson, diameter_ratio, strain_threshold, angle_threshold,
-    weibull_modulus (None: no disorder), seed, breakage, twist_in_angle, soft_temperature
+    weibull_modulus (None: no disorder), seed, breakage, twist_in_angle, soft_temperature,
+    volumetric_stiffness (absent or 0 everywhere: the volumetric term is not compiled)
     (each material value a scalar or a list per material tag).  ``damping``: local, viscous.
     ``simulation``: dt (s or "auto"), dt_safety, precision, gravity (3-vector or None),
     rotation.  ``contacts``: youngs_modulus, poisson, restitution, friction, skin,
@@ -191,6 +193,10 @@ def build(plan: Plan) -> Built:
     if len(pairs) and bm.get("youngs_modulus") is None:
         raise SceneError(f"{plan.source}: [beams] youngs_modulus: required key is missing ({len(pairs)} beams)")
     n_materials = _check_materials(plan)
+    kappa = bm.get("volumetric_stiffness")
+    kappa = 0.0 if kappa is None else kappa
+    # the term is compiled only where some material asks for it (a scene compiles only its physics)
+    volumetric_on = bool(np.any(np.asarray(kappa, np.float64) > 0)) and len(pairs) > 0
     contact_kw = {}
     if ct is not None:
         if ct["skin"] is not None and len(r) and ct["skin"] > MAX_SKIN_RADII * float(np.max(r)):
@@ -208,7 +214,7 @@ def build(plan: Plan) -> Built:
                 seed=bm["seed"], breakage=bm["breakage"], twist_in_angle=bm["twist_in_angle"],
                 disorder=bm["weibull_modulus"] is not None, rotation=sim.get("rotation", True),
                 gravity=sim.get("gravity") is not None, local_damping=dmp["local"] > 0, viscous_damping=dmp["viscous"] > 0,
-                precision=sim["precision"], n_walls=len(walls), **contact_kw,
+                precision=sim["precision"], n_walls=len(walls), volumetric=volumetric_on, **contact_kw,
             )
             # no beams: the beam modulus is never used (1 Pa stands for it, any positive number would do)
             modulus = bm["youngs_modulus"] if bm.get("youngs_modulus") is not None else 1.0
@@ -217,6 +223,7 @@ def build(plan: Plan) -> Built:
                 strain_threshold=bm["strain_threshold"], angle_threshold=bm["angle_threshold"],
                 soft_temperature=bm["soft_temperature"], density=plan.density, damping_local=dmp["local"],
                 damping_viscous=dmp["viscous"], gravity=sim.get("gravity") or (0.0, 0.0, 0.0),
+                volumetric_stiffness=kappa,
             )
             if bm["weibull_modulus"] is not None:
                 kw["weibull_modulus"] = bm["weibull_modulus"]
