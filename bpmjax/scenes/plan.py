@@ -85,7 +85,8 @@ class Plan:
         """Material count: the largest tag + 1, or the longest per-material list."""
         if self.n_materials is not None:
             return int(self.n_materials)
-        lengths = [len(v) for v in list(self.beams.values()) + [self.density] if isinstance(v, list)]
+        # the per-material keys only: [beams] pairs is a list too (one entry per beam, not per material)
+        lengths = [len(v) for _, v in self.material_values() if isinstance(v, list)]
         tags = int(np.max(self.material)) + 1 if len(self.material) else 1
         return max([tags] + lengths)
 
