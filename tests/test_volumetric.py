@@ -285,22 +285,26 @@ def test_energy_is_conserved_and_the_time_step_accounts_for_the_term():
     p_plain = make_params(plain.spec, dt=1.0)
     crit_plain = critical_time_step(plain, p_plain, engine.init(plain, p_plain, x))["critical"]
     assert crit < 0.9 * crit_plain, (crit, crit_plain)
-    t_end = 400 * crit
+    n = 1000  # every run below is made of 1000-step chunks: one compiled program
     drifts = []
-    for f in (0.2, 0.1):
+    for f, chunks in ((0.2, 2), (0.1, 4)):  # the same 400 critical steps of time
         p = params._replace(dt=jnp.asarray(f * crit))
-        final, meas = engine.advance(model, p, s0, int(round(t_end / (f * crit))))
-        total = np.asarray(meas.kinetic + meas.beam_energy)
+        s, totals = s0, []
+        for _ in range(chunks):
+            s, meas = engine.advance(model, p, s, n)
+            totals.append(np.asarray(meas.kinetic + meas.beam_energy))
+        total = np.concatenate(totals)
         drifts.append(np.max(np.abs(total - total[0])) / total[0])
+    final = s
     e_vol = float(volumetric.energy(params, model.topology, final.position, jnp.ones(model.spec.n_beams)))
     e_all = float(engine.energies(model, params, final)["beam"])
     assert e_vol > 0.1 * e_all, (e_vol, e_all)  # the term carries a real share of the stored energy
     assert drifts[0] < 0.05 and 3.0 < drifts[0] / drifts[1] < 5.0, drifts
     # stable just below the estimate
     p = params._replace(dt=jnp.asarray(0.98 * crit))
-    _, meas = engine.advance(model, p, s0, 2000)
+    _, meas = engine.advance(model, p, s0, n)
     total = np.asarray(meas.kinetic + meas.beam_energy)
-    assert np.max(total[-500:]) < 1.5 * np.max(total[:500])
+    assert np.max(total[-250:]) < 1.5 * np.max(total[:250])
 
 
 # ---------------------------------------------------------------- Poisson's ratio of a UCS test
@@ -329,7 +333,7 @@ def test_poisson_ratio_rises_with_the_term_in_a_ucs_test():
             res = run_ucs(s)
         eps, lat, sig = (res.curve[c] for c in ("axial_strain", "lateral_strain", "axial_stress_MPa"))
         sel = eps > 0.2 * eps[-1]
-        out[k] = dict(nu=-np.polyfit(eps[sel], lat[sel], 1)[0], E=np.polyfit(eps[sel], sig[sel], 1)[0],
+        out[k] = dict(n=specimen.n_spheres, nu=-np.polyfit(eps[sel], lat[sel], 1)[0], E=np.polyfit(eps[sel], sig[sel], 1)[0],
                       qs=res.summary["quasi_static_error"], ok=res.summary["quasi_static"])
     assert out[0.0]["ok"] and out[kappa]["ok"], out
     assert out[kappa]["nu"] > out[0.0]["nu"] + 0.02, out
