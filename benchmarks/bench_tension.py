@@ -1,0 +1,113 @@
+"""The calibration's Brazilian check (calibrate.tension.TensionCheck) at the main job's fitted point.
+
+    python benchmarks/bench_tension.py                 # 8 seeds, 3 checks (about 3 minutes on 2 cores)
+    python benchmarks/bench_tension.py --params DIR/params.json --config UCS.toml --seeds 8
+    python benchmarks/bench_tension.py --tiny --out DIR  # smoke run: 2 seeds, platens 8 x faster
+
+Figures (printed, and written as ``tension.json`` into ``--out``, default benchmarks/results): the disc's sphere
+and beam counts; the seconds of one check (8 seeds, threads one per core; the packing and the first build are
+timed apart, the first check includes the compilation, so the reported figure is the second one, at the base
+point again); the mean BTS over the seeds and its spread (standard deviation over the seeds, ddof 1); the
+worst seed's quasi-static error; d log BTS / d log eps_th and d log BTS / d log theta_th by forward
+differences in log (each threshold x exp(0.1), the same seeds), with the per-seed differences' mean and
+standard deviation.  The machine's 1-minute load average is recorded beside each check (a shared machine:
+the seconds are upper bounds).
+
+The default point is the main job's fit (``bpmjax-calibrate fit`` on calibrate/data/default.toml, its
+params.json): E_b, eps_th, theta_th below, diameter ratio 1/12, Weibull modulus 6; ``--params`` reads a fit's
+params.json instead.  The UCS config is the calibration's default; the check applies the values by
+similarity, as the fit does.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+sys.path.insert(0, os.path.dirname(HERE))
+from _machine import machine_info, save_results  # noqa: E402
+
+#: the main job's fitted point (its params.json, 412 spheres, 8 seeds)
+MAIN_JOB = {"youngs_modulus": 107824372417337.0, "strain_threshold": 0.004462907079146064,
+            "angle_threshold": 0.022314535395730323, "diameter_ratio": 1.0 / 12.0, "weibull_modulus": 6.0}
+NAMES = tuple(MAIN_JOB)
+#: the log step of the forward differences
+STEP = 0.1
+#: Lac du Bonnet granite's lab BTS (MPa; calibrate.targets.ROCKS)
+LAB_BTS_MPA = 8.8
+
+
+def read_params(path: str) -> dict:
+    with open(path) as fh:
+        p = json.load(fh)
+    return {k: float(p[k]["value"]) for k in NAMES if k in p}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default=None, help="the UCS calibration config (default calibrate/data/default.toml)")
+    ap.add_argument("--params", default=None, help="a fit's params.json (default: the main job's point)")
+    ap.add_argument("--seeds", type=int, default=8, help="disorder seeds per check (0 .. K-1)")
+    ap.add_argument("--threads", type=int, default=None, help="members at once (default one per core)")
+    ap.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, platens 8 x faster (not quasi-static)")
+    ap.add_argument("--out", default=os.path.join(HERE, "results"), help="directory for tension.json")
+    args = ap.parse_args(argv)
+
+    from bpmjax.scenes.ucs import load_config
+    from calibrate.defaults import DEFAULT_CONFIG
+    from calibrate.tension import TensionCheck
+
+    values = read_params(args.params) if args.params else dict(MAIN_JOB)
+    seeds = list(range(2 if args.tiny else args.seeds))
+    speed_factor = 8.0 if args.tiny else 1.0
+    cfg = load_config(args.config or DEFAULT_CONFIG)
+    t0 = time.perf_counter()
+    check = TensionCheck(cfg, threads=args.threads)
+    check.base(values.get("diameter_ratio"))
+    build_s = time.perf_counter() - t0
+
+    def one(vals, what):
+        load = os.getloadavg()[0]
+        r = check.run(vals, seeds, speed_factor=speed_factor)
+        print(f"{what}: BTS {r['bts_mpa']:.3f} +- {r['seed_spread']['bts_mpa']:.3f} MPa (sd over {len(seeds)} seeds), "
+              f"worst quasi-static error {r['quasi_static_error'] * 100:.1f} %, {r['steps']} steps, "
+              f"{r['wall_seconds']:.1f} s at load {load:.2f}", flush=True)
+        return {"load_avg_1min_before": load, **{k: v for k, v in r.items() if k != "units"}}
+
+    first = one(values, "base (compiling)")
+    base = one(values, "base")
+    slopes = {}
+    for name in ("strain_threshold", "angle_threshold"):
+        up = one({**values, name: values[name] * math.exp(STEP)}, f"{name} x exp({STEP})")
+        per_seed = (np.log(up["seed_metrics"]["bts_mpa"]) - np.log(base["seed_metrics"]["bts_mpa"])) / STEP
+        slopes[name] = {
+            "d_log_bts_d_log": float((math.log(up["bts_mpa"]) - math.log(base["bts_mpa"])) / STEP),
+            "per_seed_mean": float(per_seed.mean()),
+            "per_seed_sd": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
+            "check": up,
+        }
+        print(f"d log BTS / d log {name} = {slopes[name]['d_log_bts_d_log']:.3f} (per seed "
+              f"{slopes[name]['per_seed_mean']:.3f} +- {slopes[name]['per_seed_sd']:.3f} sd)", flush=True)
+    print(f"disc: {base['n_particles']} spheres, {base['n_beams']} beams, D {base['diameter_m'] * 1e3:.2f} mm x "
+          f"t {base['thickness_m'] * 1e3:.2f} mm; packed and built in {build_s:.1f} s; one {len(seeds)}-seed check "
+          f"{base['wall_seconds']:.1f} s (the first, compiling: {first['wall_seconds']:.1f} s); lab BTS "
+          f"{LAB_BTS_MPA} MPa (Lac du Bonnet)")
+    payload = {"benchmark": "tension", "tiny": args.tiny, "machine": machine_info(), "config": cfg.path,
+               "values": values, "seeds": seeds, "speed_factor": speed_factor, "log_step": STEP,
+               "lab_bts_mpa": LAB_BTS_MPA, "build_seconds": build_s, "first_check": first, "check": base,
+               "slopes": slopes,
+               "notes": "wall_seconds: one check of all seeds (threads one per core) on a shared machine, an upper "
+                        "bound; load_avg_1min_before: the 1-minute load average before each check"}
+    save_results("tension_tiny" if args.tiny else "tension", payload, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
