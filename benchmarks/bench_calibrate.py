@@ -28,6 +28,10 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from _machine import machine_info, write_json  # noqa: E402
 
+# both searches on one disorder seed and no uncertainty stage: this benchmark compares the searches on the same
+# single-seed simulator (the fit's seed ensemble multiplies every run's cost by the seeds / cores for both alike)
+ONE_SEED = {"seeds": 1, "uncertainty": False}
+
 class Budget(Exception):
     pass
 
@@ -66,7 +70,7 @@ def main(argv=None) -> int:
     tol = 0.03
 
     # --- bpmjax
-    f = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit, iterations=1 if args.tiny else 8), log=print)
+    f = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit, iterations=1 if args.tiny else 8, **ONE_SEED), log=print)
     t0 = time.perf_counter()
     import tempfile
 
@@ -80,7 +84,7 @@ def main(argv=None) -> int:
     print("bpmjax:", ours)
 
     # --- Nelder-Mead on the same hard runs
-    nm = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit), log=lambda *a: None)
+    nm = Fitter(targets, config=cfg, specimen=specimen, options=FitOptions(fit=fit, **ONE_SEED), log=lambda *a: None)
     base = dict(nm.values)
     runs = []
 

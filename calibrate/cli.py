@@ -55,18 +55,21 @@ def _cmd_fit(args) -> int:
     specimen = load_specimen(cfg, args.specimen)
     fit = [k for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
            if k in args.fit.split(",")]
-    opts = FitOptions(fit=fit, iterations=args.iterations)
+    opts = FitOptions(fit=fit, iterations=args.iterations, seeds=args.seeds, threads=args.threads)
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
           + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
     summary, params, _ = fitter.run(args.out, resume=args.resume, progress=not args.quiet, overwrite=args.overwrite)
-    print(f"{'metric':<12} {'target':>10} {'achieved':>10} {'error %':>8}  (hard-breakage re-run)")
+    n_seeds = len(summary["seeds"])
+    print(f"{'metric':<12} {'target':>10} {'achieved':>10} {'error %':>8} {'seed sd':>9}  (hard-breakage check, "
+          f"{'mean of ' + str(n_seeds) + ' seeds' if n_seeds > 1 else 'one seed'})")
     for k, m in summary["metrics"].items():
         if m["target"] is None:
             continue
         err = "" if m["relative_error"] is None else f"{m['relative_error'] * 100:8.2f}"
         achieved = "-" if m["achieved"] is None else f"{m['achieved']:.4g}"
-        print(f"{k:<12} {m['target']:>10.4g} {achieved:>10} {err}  {m.get('status', '')}")
+        sd = f"{m['seed_spread']:9.3g}" if m.get("seed_spread") is not None else " " * 9
+        print(f"{k:<12} {m['target']:>10.4g} {achieved:>10} {err:>8} {sd}  {m.get('status', '')}")
     print(f"{summary['iterations']} iterations, {summary['simulations']} simulations, "
           f"{summary['forward_equivalents']} forward-run equivalents, {summary['wall_seconds']:.0f} s, "
           f"best of {len(summary['checks'])} hard checks: {summary['best_check']}")
@@ -171,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated parameters to fit (youngs_modulus, strain_threshold, angle_threshold, "
                    "diameter_ratio, weibull_modulus)")
     f.add_argument("--iterations", type=_positive_int, default=12, help="gradient iterations at most (default 12)")
+    f.add_argument("--seeds", type=_positive_int, default=8,
+                   help="disorder realisations of every hard check (default 8): the config's [beams] seed and the next "
+                   "K-1, the same ones throughout; each metric judged is the mean over them, reported with its spread "
+                   "(1: one seed, as before; the cost grows as K / cores)")
+    f.add_argument("--threads", type=_positive_int, default=None,
+                   help="seeds run at once (default: one per core; the results do not depend on it)")
     f.add_argument("--out", required=True, help="output directory")
     f.add_argument("--resume", action="store_true",
                    help="continue an interrupted fit in DIR (fit_state.npz, fit_runs.json) with the same inputs: "

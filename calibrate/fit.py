@@ -67,15 +67,19 @@ from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
 from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
 
+from . import sensitivity as sens
+from .ensemble import SeedEnsemble
+from .tension import TensionCheck
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
 from .targets import TargetError
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain")
-NOT_FITTED = ("bts_mpa",)  # targets a fit accepts but cannot run the test of yet
+METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa")
+NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
-PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain"}
+PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
+               "bts_mpa": "BTS"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 DIAMETER_RATIO_RANGE = (1.0 / 12.0, 1.0 / 3.0)
 HISTORY_COLUMNS = ("iteration", "loss", "grad_norm", "seconds", "temperature", "youngs_modulus_pa", "strain_threshold",
@@ -98,6 +102,13 @@ class FitOptions:
     beta_iterations: int = 6
     scale_runs: int = 8  # hard runs at most for the modulus / threshold scaling (stage 2); 0: none
     breakage: str = "straight_through"  # the gradient model: "straight_through" (hard forward) or "soft"
+    # disorder realisations of every hard check (calibrate.ensemble): the model is their mean; 1: one seed
+    seeds: int = 8
+    threads: int | None = None  # members run at once (default: one per core); results do not depend on it
+    # after the fit: the sensitivity matrix and the Laplace covariance at the best check (calibrate.sensitivity;
+    # one hard check per fitted threshold / Weibull parameter)
+    uncertainty: bool = True
+    tension_runs: int = 4  # Brazilian checks at most for the strain threshold (a BTS target; calibrate.tension)
 
 
 def _weight(targets, key) -> float:
@@ -148,7 +159,7 @@ def soft_metrics(strain, stress, lateral):
 YOUNG_KEYS = {"tangent": ("young", "young_gpa"), "secant": ("young_secant", "young_secant_gpa")}
 
 #: the fit's stages in order; ``FitState.stage`` is the last one done
-STAGES = ("start", "poisson", "scales", "gradient", "done")
+STAGES = ("start", "poisson", "scales", "tension", "gradient", "done")
 STATE_FILE = "fit_state.npz"
 # every simulation of a fit, kept as it ends (its figures and curve), so that a resumed fit replays the
 # stage it was interrupted in from these records instead of running them again: the same steps, the
@@ -327,6 +338,9 @@ class Fitter:
         self._results = {}  # check source -> its hard run's UCSResult (this process's checks)
         self._runs = {}  # run key -> record of a finished simulation (RUNS_FILE; a resume replays them)
         self._runs_path = None  # where ``run`` keeps them
+        self._tension = None  # calibrate.tension.TensionCheck, built when first needed
+        self._tension_stage = False  # set by the tension stage (and a resume past it): checks include BTS
+        self._tension_counted = set()  # the Brazilian checks counted in the fit's cost (each once)
 
     @property
     def values(self) -> dict:
@@ -366,16 +380,67 @@ class Fitter:
         key = _run_key("hard", values, speed_factor)
         entry = self._runs.get(key)
         if entry is not None:
-            return _Recalled(self, values, speed_factor, entry)
-        res = self.simulate_hard(values, speed_factor)
-        curve = getattr(res, "curve", None)
-        self._record(key, {"summary": res.summary,
-                           "curve": None if curve is None else {k: np.asarray(v).tolist() for k, v in curve.items()}})
+            res = _Recalled(self, values, speed_factor, entry)
+        else:
+            res = self.simulate_hard(values, speed_factor)
+            curve = getattr(res, "curve", None)
+            self._record(key, {"summary": res.summary,
+                               "curve": None if curve is None else {k: np.asarray(v).tolist() for k, v in curve.items()}})
+        if self.tension_on:  # the Brazilian check at the same point joins the UCS one (its own record)
+            res.summary = self._merged(res.summary, self.tension_run(values))
         return res
 
+    def tension_run(self, values: dict) -> dict:
+        """The Brazilian check at ``values`` (``calibrate.tension.TensionCheck``: the mean BTS over the fit's seeds, at
+        the disc's own quasi-static platen speed), read back from the fit's records when it ran already."""
+        key = _run_key("tension", values)
+        entry = self._runs.get(key)
+        if entry is None:
+            if self._tension is None:
+                self._tension = TensionCheck(self.base_config, threads=self.options.threads)
+            entry = {"summary": self._tension.run(values, self.seeds())}
+            self._record(key, entry)
+        return entry["summary"]
+
+    @staticmethod
+    def _merged(ucs: dict, tension: dict) -> dict:
+        """A UCS check's summary with the Brazilian check's BTS (mean over the seeds, its seed figures and
+        quasi-static verdict apart: the UCS platen speed is judged on the UCS test alone)."""
+        out = dict(ucs)
+        out["bts_mpa"] = tension["bts_mpa"]
+        for k in ("seed_metrics", "seed_spread"):
+            if k in ucs and k in tension:
+                out[k] = {**ucs[k], "bts_mpa": tension[k]["bts_mpa"]}
+        out["tension_quasi_static"] = bool(tension["quasi_static"])
+        out["tension_quasi_static_error"] = float(tension["quasi_static_error"])
+        return out
+
+    def _count_tension(self, values: dict) -> int:
+        """1 the first time a fit uses the Brazilian check at ``values`` (then it is counted), else 0."""
+        key = _run_key("tension", values)
+        if not self.tension_on or key in self._tension_counted:
+            return 0
+        self._tension_counted.add(key)
+        return 1
+
+    @property
+    def tension_on(self) -> bool:
+        """Whether every hard check includes the Brazilian check: a judged BTS target, from the tension stage on."""
+        return self._tension_stage and "bts_mpa" in self._judged()
+
+    def seeds(self) -> list:
+        """The disorder seeds of every hard check: the config's [beams] seed and the next ``options.seeds - 1``."""
+        s0 = int(self.base_config["beams"]["seed"])
+        return list(range(s0, s0 + max(1, int(self.options.seeds))))
+
     def simulate_hard(self, values: dict, speed_factor: float = 1.0):
-        """A hard-breakage UCS run to softening at ``values`` (bpmjax.scenes.ucs.run_ucs)."""
-        return run_ucs(self.ucs_setup(values, "hard", speed_factor), quasi_static="ignore")
+        """A hard-breakage UCS test at ``values`` to softening: with ``options.seeds`` > 1 the seed ensemble
+        (``calibrate.ensemble.SeedEnsemble``: metrics are the means over the seeds, the curve the mean curve),
+        else one run (``bpmjax.scenes.ucs.run_ucs``)."""
+        setup = self.ucs_setup(values, "hard", speed_factor)
+        if self.options.seeds > 1 and setup.model.spec.disorder:
+            return SeedEnsemble(setup, self.seeds(), self.options.threads).run()
+        return run_ucs(setup, quasi_static="ignore")
 
     def _record(self, key: str, entry: dict):
         """Keep a finished simulation's record (and write the records out, atomically, when ``run`` keeps them)."""
@@ -406,7 +471,8 @@ class Fitter:
             factor = self._slower(seen, factor)
         for attempt in range(QS_RETRIES + 1):
             res = self.hard_run(values, factor)
-            state = state._replace(simulations=state.simulations + 1, forward_equivalents=state.forward_equivalents + 1.0)
+            n = 1 + self._count_tension(values)  # the Brazilian check counts as a run of its own
+            state = state._replace(simulations=state.simulations + n, forward_equivalents=state.forward_equivalents + n)
             qs = res.summary["quasi_static_error"]
             seen.append((factor, qs))
             if not quasi_static or res.summary["quasi_static"] or attempt == QS_RETRIES:
@@ -435,14 +501,21 @@ class Fitter:
     def score(self, summary: dict, reachable=None) -> float:
         """How far a hard run is from the targets: the largest |achieved / target - 1| / tolerance over
         the targets ``within_tolerance`` judges (<= 1: every one met).  A run that is not quasi-static
-        scores no better than 1 + its error (it cannot be the answer while a quasi-static one exists)."""
-        worst = 0.0
+        scores no better than 1 + its error (it cannot be the answer while a quasi-static one exists).  A judged
+        target whose test did not run at the point (BTS, before the tension stage) adds 1: the point ranks by the
+        rest, below any point where every target was measured and met."""
+        worst, unmeasured = 0.0, False
         for key in self._judged(reachable):
+            if key == "bts_mpa" and key not in summary:  # its test not run at this point (before the tension
+                unmeasured = True                         # stage): ranked after every measured miss
+                continue
             err = abs(self.achieved(summary, key) / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
             worst = max(worst, err if math.isfinite(err) else math.inf)
         if not summary.get("quasi_static", True):
             worst = max(worst, 1.0 + summary["quasi_static_error"])
-        return worst
+        if not summary.get("tension_quasi_static", True):
+            worst = max(worst, 1.0 + summary["tension_quasi_static_error"])
+        return 1.0 + worst if unmeasured else worst
 
     def _add_check(self, state: FitState, values: dict, summary: dict, source: str, verified: bool = True) -> FitState:
         """``state`` with one more checked point (its hard run's ``summary``; ``verified`` False: figures
@@ -466,15 +539,16 @@ class Fitter:
         fix = young_t / young
         values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
         predicted = dict(summary)
-        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa"):
-            predicted[k] = summary[k] * fix
+        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa"):
+            if k in summary:
+                predicted[k] = summary[k] * fix
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
         return state, fix, state.checks[-1]
 
     def achieved(self, summary: dict, key: str) -> float:
         """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
         for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
-        return float(summary[self.young_key if key == "young_gpa" else key])
+        return float(summary.get(self.young_key if key == "young_gpa" else key, math.nan))
 
     def _problem(self, values, breakage="soft", strain_end=None, speed_factor=1.0):
         setup = self.ucs_setup(values, breakage, speed_factor)
@@ -556,7 +630,10 @@ class Fitter:
         young_t, ucs_t = self.scale_targets()
         fit = self.options.fit
         scale_e = young_t is not None and "youngs_modulus" in fit
-        scale_k = ucs_t is not None and "strain_threshold" in fit and "angle_threshold" in fit
+        # the thresholds k scales: the fitted ones, less the strain threshold when a BTS target sets it (stage 2b)
+        bts = "bts_mpa" in self._judged(state.reachable)
+        scaled_k = tuple(n for n in ("strain_threshold", "angle_threshold") if n in fit and not (bts and n == "strain_threshold"))
+        scale_k = ucs_t is not None and bool(scaled_k)
         state = state._replace(stage="scales", scale_history=[])
         if not (scale_e or scale_k):
             return state, None
@@ -583,7 +660,7 @@ class Fitter:
                 # d log UCS / d log k = 0.89 measured over disorder seeds
                 jac = np.array([[1.0, 0.0], [1.0, 0.89]])
             x = np.array([math.log(state.values["youngs_modulus"] / base["youngs_modulus"]),
-                          math.log(state.values["strain_threshold"] / base["strain_threshold"])])
+                          math.log(state.values[scaled_k[0]] / base[scaled_k[0]]) if scaled_k else 0.0])
             x_prev = r_prev = None
             for n in range(self.options.scale_runs):
                 label = f"scale run {len(rows) + 1}"
@@ -626,10 +703,45 @@ class Fitter:
                 step = np.clip(step, -0.5, 0.5) if quasi_static else np.clip(step, -5.0, 5.0)
                 x_prev, r_prev, x = x, r, x + step
                 values = dict(state.values, youngs_modulus=base["youngs_modulus"] * math.exp(x[0]))
-                for name in ("strain_threshold", "angle_threshold"):
+                for name in scaled_k:
                     values[name] = float(np.clip(base[name] * math.exp(x[1]), *BOUNDS[name]))
                 state = state._replace(values=values)
         return state, res
+
+    # ------------------------------------------------------------ stage 2b: tension
+    def fit_tension(self, state: FitState) -> FitState:
+        """Stage 2b (a BTS target): the strain threshold for the Brazilian tensile strength, E_b and the angle
+        threshold kept from the scaling stage's best check (UCS does not move with the strain threshold:
+        d log UCS / d log eps_th = 0.006 against 0.84 for the angle threshold, measured at the main job's point;
+        the scaling stage scales the angle threshold alone when BTS is a target).  Secant steps in log eps_th on
+        the Brazilian check (``tension_runs`` at most; the first assumes BTS ~ eps_th), then the UCS check at
+        the point found, which carries the BTS: the next state."""
+        state = state._replace(stage="tension")
+        self._tension_stage = True
+        if "bts_mpa" not in self._judged(state.reachable):
+            return state
+        best = best_check(state.checks)
+        values = dict(best["values"]) if best is not None else dict(state.values)
+        target = self.targets.bts_mpa
+        x_prev = r_prev = None
+        slope = 1.0
+        for n in range(max(1, self.options.tension_runs)):
+            t = self.tension_run(values)
+            n_new = self._count_tension(values)
+            state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
+            r, x = math.log(t["bts_mpa"] / target), math.log(values["strain_threshold"])
+            self.log(f"tension run {n + 1}: BTS = {t['bts_mpa']:.2f} MPa (target {target:g}) at strain threshold "
+                     f"{values['strain_threshold']:.4g}, Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
+            if self._within("bts_mpa", t["bts_mpa"], target) or n + 1 == self.options.tension_runs:
+                break
+            if x_prev is not None and x != x_prev:
+                slope = float(np.clip((r - r_prev) / (x - x_prev), 0.1, 3.0))
+            x_prev, r_prev = x, r
+            values = dict(values, strain_threshold=float(np.clip(math.exp(x - np.clip(r / slope, -1.0, 1.0)),
+                                                                *BOUNDS["strain_threshold"])))
+        state = state._replace(values=values, speed_factor=best["speed_factor"] if best is not None else state.speed_factor)
+        state, _ = self._hard(state, values, f"tension run {n + 1}: UCS and BTS")
+        return state
 
     # ------------------------------------------------------------ stage 3: gradients
     def loss_fn(self, prob, grid_stress=None, values=None):
@@ -688,9 +800,12 @@ class Fitter:
     def unfitted_targets(self) -> dict:
         """Target -> the parameter it needs that the options leave unfitted (Poisson's ratio is set by the
         diameter ratio alone): such a target is reported, never judged."""
+        out = {}
         if self.targets.poisson is not None and "diameter_ratio" not in self.options.fit:
-            return {"poisson": "diameter_ratio"}
-        return {}
+            out["poisson"] = "diameter_ratio"
+        if self.targets.bts_mpa is not None and "strain_threshold" not in self.options.fit:
+            out["bts_mpa"] = "strain_threshold"
+        return out
 
     def _judged(self, reachable=None):
         """The targets a fit is judged on: those given, reachable, and fitted."""
@@ -815,7 +930,7 @@ class Fitter:
                 source = f"iteration {it + 1}"
                 state, last_hard = self._hard(state, state.values, source)
                 hard = dict(last_hard.summary)
-                row.update({f"hard_{k}": float(hard[k]) for k in dict.fromkeys((*METRICS, self.young_key))})
+                row.update({f"hard_{k}": float(hard.get(k, math.nan)) for k in dict.fromkeys((*METRICS, self.young_key))})
                 # the similarity-corrected point (E met exactly) is a check of its own, and the iterate moves there
                 state, fix, check = self._by_similarity(state, hard, source, young_t)
                 if check is not None:
@@ -872,7 +987,7 @@ class Fitter:
     def inputs(self) -> dict:
         """What the fit's result depends on, as JSON-able values (digests for arrays): a resume must match."""
         c, sp = self.curve, self.specimen
-        options = {k: v for k, v in dataclasses.asdict(self.options).items() if k not in ("iterations", "fit")}
+        options = {k: v for k, v in dataclasses.asdict(self.options).items() if k not in ("iterations", "fit", "threads")}
         return {"targets": self.targets.to_toml(),
                 "curve": None if c is None else _digest(c.axial_strain, c.axial_stress_mpa, c.lateral_strain),
                 "config": config_toml(self.base_config),
@@ -944,8 +1059,12 @@ class Fitter:
         if state.stage == "poisson":
             state, _ = self.fit_scales(state)
             save(state)  # a resume starts after stages 1-2
+        if state.stage == "scales":
+            state = self.fit_tension(state)
+            save(state)
             if state.converged:
-                self.log("every target within tolerance after the scaling stage: no gradient iteration needed")
+                self.log("every target within tolerance after the scaling stages: no gradient iteration needed")
+        self._tension_stage = True  # from here on (a resume included) every check carries its BTS
         if not state.converged:
             state, _ = self.fit_gradients(state, save=save, progress=progress)
         # the answer is the best hard-checked point, never the last iterate
@@ -954,9 +1073,63 @@ class Fitter:
         state = state._replace(values=dict(best["values"]), stage="done")
         save(state)
         self.log(f"best check: {best['source']} (score {best['score']:.3g}; <= 1: every judged target met)")
-        return self._report(out_dir, final, state, time.perf_counter() - t_start)
+        uncertainty = None
+        if self.options.uncertainty:
+            state, uncertainty = self.fit_uncertainty(state, final)
+            save(state)
+        return self._report(out_dir, final, state, time.perf_counter() - t_start, uncertainty)
 
-    def _report(self, out_dir, final, state: FitState, wall):
+    # ------------------------------------------------------------ what the targets determine
+    def noise(self, summary: dict, keys) -> np.ndarray:
+        """Covariance of the log misfit of targets ``keys`` (``calibrate.sensitivity``): the seed covariance of the
+        seed-mean figures plus each target's lab scatter ((spread / value)^2); a target with neither counts with
+        its tolerance as its standard deviation."""
+        feats = [sens.FEATURES[[sens.TARGET_OF[f] for f in sens.FEATURES].index(k)] for k in keys]
+        idx = [sens.FEATURES.index(f) for f in feats]
+        seed = sens.seed_covariance(summary, self.young_key)
+        cov = np.zeros((len(keys), len(keys))) if seed is None else seed[np.ix_(idx, idx)]
+        for i, k in enumerate(keys):
+            spread = self.targets.spread.get(k)
+            if spread is not None:
+                cov[i, i] += (spread / getattr(self.targets, k)) ** 2
+            elif seed is None:
+                cov[i, i] += _tolerance(self.targets, k) ** 2
+        return cov
+
+    def fit_uncertainty(self, state: FitState, final):
+        """The sensitivity matrix d log feature / d log parameter at the best check (forward differences of the seed
+        ensemble, common seeds; E_b by similarity) and the Laplace covariance of the fitted parameters from the
+        judged targets: (next state, report dict)."""
+        best = best_check(state.checks)
+        names = [n for n in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+                 if n in self.options.fit and (n != "weibull_modulus" or final.setup.model.spec.disorder)]
+        perturbed = {}
+        for n in names:
+            if n == "youngs_modulus":
+                continue
+            v = dict(best["values"])
+            v[n] = float(np.clip(v[n] * math.exp(sens.STEP), *BOUNDS[n]))
+            res = self.hard_run(v, best["speed_factor"])
+            n_new = 1 + self._count_tension(v)
+            state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
+            perturbed[n] = res.summary
+            self.log(f"sensitivity: {n} x{math.exp(sens.STEP):.3f}: E = {self.achieved(res.summary, 'young_gpa'):.2f} GPa, "
+                     f"UCS = {res.summary['ucs_mpa']:.1f} MPa")
+        S = sens.sensitivity(final.summary, perturbed, names, self.young_key)
+        keys = [k for k in self._judged(state.reachable) if k in sens.TARGET_OF.values()]
+        rows = [[sens.TARGET_OF[f] for f in sens.FEATURES].index(k) for k in keys]
+        lap = sens.laplace(S, rows, names, self.noise(final.summary, keys))
+        for n in names:
+            self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
+                                 f"not identifiable by the targets {', '.join(keys)} (sd of its log {lap['sigma_log'][n]:.2f})"))
+        report = {"features": list(sens.FEATURES), "parameters": names, "matrix": S.tolist(), "log_step": sens.STEP,
+                  "targets": keys, "seeds": list(final.summary.get("seeds", [])), **lap,
+                  "units": "matrix: d log(feature) / d log(parameter); sigma_log: standard deviation of the log "
+                           "parameter (about its relative error); features: young (the target's kind), poisson, UCS, "
+                           "peak strain, crack initiation stress / UCS"}
+        return state, report
+
+    def _report(self, out_dir, final, state: FitState, wall, uncertainty: dict | None = None):
 
         s = final.summary
         t = self.targets
@@ -971,6 +1144,10 @@ class Fitter:
                      "tolerance": None if target is None else _tolerance(t, key)}
             if key == "young_gpa":
                 entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
+            spread = s.get("seed_spread", {}).get(self.young_key if key == "young_gpa" else key)
+            if spread is not None:  # achieved is the mean over the seeds; how far the seeds scatter about it
+                entry["seed_spread"] = spread
+                entry["standard_error"] = spread / math.sqrt(len(s["seeds"]))
             if key in unreachable:
                 entry["reachable_range"] = unreachable[key]
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
@@ -1000,6 +1177,10 @@ class Fitter:
             not_fitted = self.not_fitted + list(self.unfitted_targets())
             if not_fitted:
                 status += f" ({', '.join(not_fitted)} not fitted)"
+        if uncertainty is not None:
+            loose = [n for n in uncertainty["parameters"] if not uncertainty["identifiable"][n]]
+            if loose:
+                status += f" ({', '.join(loose)} not identifiable by these targets)"
         summary = {
             "status": status,
             "metrics": metrics,
@@ -1011,6 +1192,8 @@ class Fitter:
             "best_check": best["source"],
             "checks": [{k: v for k, v in c.items()} for c in state.checks],
             "platen_speed_factor": best["speed_factor"],
+            # every hard check is the mean over these disorder seeds ([beams] seed of each realisation)
+            "seeds": list(s.get("seeds", [int(self.base_config["beams"]["seed"])])),
             "scale_runs": state.scale_history,
             "hard_rerun": {k: s[k] for k in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain",
                                               "quasi_static_error", "quasi_static", "n_particles", "n_beams", "steps")},
@@ -1023,6 +1206,17 @@ class Fitter:
                       "bounds": list(DIAMETER_RATIO_RANGE if k == "diameter_ratio" else BOUNDS[k])}
                   for k, v in state.values.items()}
         params["youngs_modulus"]["fitted"] = "youngs_modulus" in self.options.fit
+        if uncertainty is not None:
+            summary["sensitivity"] = uncertainty
+            for n in uncertainty["parameters"]:
+                sd = uncertainty["sigma_log"][n]
+                params[n]["identifiable"] = uncertainty["identifiable"][n]
+                # +- 1 sd of the value (the log's sd, as a relative error and in the unit), or why none
+                params[n]["sigma_relative"] = sd if uncertainty["identifiable"][n] else None
+                params[n]["sigma"] = sd * params[n]["value"] if uncertainty["identifiable"][n] else None
+                if not uncertainty["identifiable"][n]:
+                    params[n]["fitted"] = (f"not identifiable: the targets {', '.join(uncertainty['targets'])} do not "
+                                           f"determine it (see summary.json sensitivity.unidentified)")
         cfg = config_of(final.setup)  # the parameters, platen speed and time step of the final run, written out
         radii = np.asarray(final.setup.model.topology.radius, np.float64)
         # the particle size these parameters hold for: bpmjax ucs warns on a specimen of another size
@@ -1052,7 +1246,14 @@ class Fitter:
         fig, ax = subplots(1, 2, figsize=(12, 4.6))
         c = final.curve
         best = best_check(checks)
-        ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"], label=f"simulated: best check ({best['source']})")
+        seeds = final.summary.get("seeds", [])
+        what = f"mean of {len(seeds)} seeds" if len(seeds) > 1 else "one seed"
+        line, = ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"],
+                           label=f"simulated, {what}: best check ({best['source']})")
+        if "axial_stress_sd_MPa" in c:
+            sd = np.asarray(c["axial_stress_sd_MPa"])
+            ax[0].fill_between(c["axial_strain"] * 100, c["axial_stress_MPa"] - sd, c["axial_stress_MPa"] + sd,
+                               color=line.get_color(), alpha=0.25, lw=0, label="± 1 standard deviation over the seeds")
         if self.curve is not None:
             ax[0].plot(self.curve.axial_strain * 100, self.curve.axial_stress_mpa, "k--", label="lab curve")
         t = self.targets

@@ -1,5 +1,6 @@
 """Calibration: gradients vs finite differences, the similarity shortcut, unreachable targets, resume."""
 import json
+import math
 
 import jax
 import jax.numpy as jnp
@@ -43,7 +44,7 @@ def medium():
 
 def fitter(specimen, targets, curve=None, config=None, **opts):
     return Fitter(targets, curve=curve, config=config or load_config(overrides=TINY), specimen=specimen,
-                  options=FitOptions(n_points=12, **opts), log=lambda *a: None)
+                  options=FitOptions(**{"n_points": 12, "seeds": 1, "uncertainty": False, **opts}), log=lambda *a: None)
 
 
 def test_similarity_stress_scales_exactly_with_beam_modulus(specimen):
@@ -269,17 +270,19 @@ def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path
 
 
 class _StandIn:
-    """A hard run's result in closed form (no simulation): E = c E_b, UCS = c E_b k (k the threshold scale),
+    """A hard run's result in closed form (no simulation): E = c E_b, UCS = c E_b k^0.9 (k the angle threshold's
+    scale: on the real specimen UCS does not move with the strain threshold),
     plus a dynamic offset: the platen-stress error is 0.2 x the speed factor (quasi-static below 0.25).
     Its curve is a parabola through the peak; its set-up (for the report) is the fitter's, built when asked."""
 
     def __init__(self, fitter, values, speed_factor, e0, t0):
-        k = values["strain_threshold"] / t0
+        k = values["angle_threshold"] / t0
         young = 40.0 * values["youngs_modulus"] / e0
         qs = 0.2 * speed_factor
         ucs, peak = 100.0 * young / 40.0 * k ** 0.9, 3e-3 * k
         self.summary = {"young_gpa": young, "young_secant_gpa": 0.9 * young, "ucs_mpa": ucs,
-                        "poisson": 0.15, "peak_strain": peak, "quasi_static_error": qs, "quasi_static": qs <= 0.05,
+                        "poisson": 0.15, "peak_strain": peak, "crack_initiation_mpa": 0.4 * ucs,
+                        "quasi_static_error": qs, "quasi_static": qs <= 0.05,
                         "n_particles": 84, "n_beams": 200, "steps": 1000}
         eps = np.linspace(0.0, 1.5 * peak, 31)
         self.curve = {"axial_strain": eps, "axial_stress_MPa": ucs * (1.0 - (eps / peak - 1.0) ** 2)}
@@ -290,11 +293,12 @@ class _StandIn:
         return self._fitter.ucs_setup(self._values, "hard", self._speed_factor)
 
 
-def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None):
+def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None, **opts):
     """A fitter whose hard runs are ``_StandIn`` (counted in ``f.calls``; the call after ``interrupt_after``
     raises KeyboardInterrupt, as Ctrl-C would); ``setups``: another stand-in fitter's built set-ups."""
-    f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
-    e0, t0 = f.values["youngs_modulus"], f.values["strain_threshold"]
+    f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"),
+               **opts)
+    e0, t0 = f.values["youngs_modulus"], f.values["angle_threshold"]
     f.calls = 0
     if setups is not None:
         f._setups = setups
@@ -402,13 +406,49 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
     assert json.loads((tmp_path / "b" / "summary.json").read_text())["metrics"]["young_gpa"]["target"] == 60.0
 
 
-def test_a_target_the_fit_cannot_run_is_reported_not_fitted(specimen, tmp_path):
-    """A Brazilian strength among the targets: the UCS fit cannot judge it, so it says so, never 'met'."""
+class _StandInTension:
+    """The Brazilian check in closed form: BTS = 8 MPa x (E_b / e0) x (eps_th / s0)^0.8, quasi-static."""
+
+    def __init__(self, e0, s0):
+        self.e0, self.s0, self.calls = e0, s0, 0
+
+    def run(self, values, seeds, speed_factor=1.0):
+        self.calls += 1
+        bts = 8.0 * values["youngs_modulus"] / self.e0 * (values["strain_threshold"] / self.s0) ** 0.8
+        return {"bts_mpa": bts, "quasi_static": True, "quasi_static_error": 0.01, "seeds": list(seeds)}
+
+
+def test_a_bts_target_is_met_by_the_strain_threshold(specimen, tmp_path):
+    """E, UCS and BTS (stand-ins in closed form): the scaling stage meets E and UCS with the angle threshold alone,
+    the tension stage then moves the strain threshold until BTS is met (secant steps in log), and the returned
+    check carries all three; the uncertainty stage finds every parameter determined."""
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=12.0)
+    f = _stand_in_fitter(specimen, targets, runs=4, uncertainty=True)
+    s0 = f.values["strain_threshold"]
+    f._tension = _StandInTension(f.values["youngs_modulus"], s0)
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert summary["converged"], summary["status"]
+    m = summary["metrics"]
+    for key in ("young_gpa", "ucs_mpa", "bts_mpa"):
+        assert m[key]["status"] == "within tolerance", (key, m[key])
+    # the closed form at the returned point: BTS = 8 x (E/40 GPa) x (eps_th/s0)^0.8
+    e_factor = m["young_gpa"]["achieved"] / 40.0
+    expect = 8.0 * e_factor * (params["strain_threshold"]["value"] / s0) ** 0.8
+    assert m["bts_mpa"]["achieved"] == pytest.approx(expect, rel=1e-9)
+    assert 1 <= f._tension.calls <= f.options.tension_runs + 4
+    assert all(params[n]["identifiable"] for n in ("youngs_modulus", "strain_threshold", "angle_threshold"))
+
+
+def test_a_bts_target_without_the_strain_threshold_is_reported_not_fitted(specimen, tmp_path):
+    """BTS among the targets but the strain threshold left out of ``fit``: nothing can move it, so it is reported
+    as not fitted, never 'met', and no Brazilian test is run."""
     f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=8.8), runs=4)
+    f.options.fit = ("youngs_modulus", "angle_threshold")
+    f._tension = _StandInTension(f.values["youngs_modulus"], f.values["strain_threshold"])
     summary, _, _ = f.run(str(tmp_path), progress=False)
     bts = summary["metrics"]["bts_mpa"]
-    assert bts["target"] == 8.8 and bts["achieved"] is None and bts["status"].startswith("not fitted")
-    assert "bts_mpa not fitted" in summary["status"]
+    assert bts["target"] == 8.8 and bts["status"].startswith("not fitted")
+    assert "bts_mpa not fitted" in summary["status"] and f._tension.calls == 0
 
 
 def test_a_target_whose_parameter_is_not_fitted_is_reported_not_judged(specimen, tmp_path):
@@ -420,3 +460,28 @@ def test_a_target_whose_parameter_is_not_fitted_is_reported_not_judged(specimen,
     nu = summary["metrics"]["poisson"]
     assert nu["target"] == 0.25 and nu["status"].startswith("not fitted: diameter_ratio")
     assert summary["status"].startswith("converged") and "poisson not fitted" in summary["status"]
+
+
+def test_the_uncertainty_stage_reports_what_the_targets_determine(specimen, tmp_path):
+    """Against the closed-form stand-in (UCS ~ E_b k^0.9 with k the angle threshold's scale, nothing depends on the
+    strain threshold, as measured on the real specimen): the sensitivity matrix is read back exactly, the strain
+    threshold is reported not identifiable (never as fitted), and the others carry the Laplace standard deviation
+    (J^T W J + I)^-1 of the closed form, W = 1 / tolerance^2 (one seed, no published spread)."""
+    from calibrate import sensitivity as sens
+
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=4, uncertainty=True)
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert summary["converged"]
+    u = summary["sensitivity"]
+    S = np.array(u["matrix"])
+    ucs, peak = sens.FEATURES.index("ucs_mpa"), sens.FEATURES.index("peak_strain")
+    assert u["parameters"] == ["youngs_modulus", "strain_threshold", "angle_threshold"]
+    assert S[ucs, 2] == pytest.approx(0.9, rel=1e-9) and S[peak, 2] == pytest.approx(1.0, rel=1e-9)
+    np.testing.assert_allclose(S[:5, 1], 0.0, atol=1e-12)
+    J = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.9]])
+    cov = np.linalg.inv(J.T @ J / 0.03**2 + np.eye(3))
+    assert params["angle_threshold"]["sigma_relative"] == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
+    assert params["youngs_modulus"]["sigma_relative"] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)
+    assert params["strain_threshold"]["identifiable"] is False and params["strain_threshold"]["sigma"] is None
+    assert params["strain_threshold"]["fitted"].startswith("not identifiable")
+    assert "strain_threshold not identifiable" in summary["status"]

@@ -46,6 +46,15 @@ def _perpendicular(n):
     return e / np.linalg.norm(e, axis=1, keepdims=True)
 
 
+def weibull_draws(n_beams: int, seed: int = 0) -> np.ndarray:
+    """(2, B) uniform draws in the open interval (0, 1) of disorder seed ``seed`` ([beams] seed): row 0 for the
+    strain thresholds' Weibull factors, row 1 for the angle thresholds'.  Open so that the Weibull transform stays
+    finite.  The one definition: a seed ensemble (``calibrate.ensemble``) gives its member of seed s the draws a
+    build with ``seed=s`` has."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(np.finfo(np.float64).eps, 1.0 - np.finfo(np.float64).eps, size=(2, n_beams))
+
+
 def build_topology(positions, radii, beam_pairs, particle_material=None, groups=(), seed=0) -> Topology:
     """Topology arrays from a packing and its beam pairs (B,2)."""
     x = np.asarray(positions, np.float64)
@@ -66,9 +75,7 @@ def build_topology(positions, radii, beam_pairs, particle_material=None, groups=
         raise InputError(f"beam {k} joins coincident particles {i[k]} and {j[k]}")
     n0 = chord / length[:, None] if len(pairs) else np.zeros((0, 3))
     e0 = _perpendicular(n0) if len(pairs) else np.zeros((0, 3))
-    rng = np.random.default_rng(seed)
-    # open interval (0,1) so that the Weibull transform stays finite
-    u = rng.uniform(np.finfo(np.float64).eps, 1.0 - np.finfo(np.float64).eps, size=(2, len(pairs)))
+    u = weibull_draws(len(pairs), seed)
 
     g_count = len(groups)
     group = np.full(n, g_count, np.int32)

@@ -1,0 +1,135 @@
+"""What the targets determine: the sensitivity matrix of the seed-mean features and the Laplace covariance.
+
+The derivative (issue #14 item 2, chosen by measurement): the straight-through derivative of the hard
+run explodes at the first broken beam (1e5-1e79 against a finite-difference reference of ~470 MPa per
+unit log threshold, see docs/calibration.md), and a single seed's finite difference is noise (cosine
+0.60-0.96 to a 7-seed one).  What is right is the derivative of the model itself, the mean over the
+fit's disorder seeds: a forward difference in log parameter of the seed ensemble
+(``calibrate.ensemble``) with the same seeds at both points (common random numbers: the seed noise
+cancels in the difference), ``h`` = 0.1 (a 10 % step, where the reference agrees with 5 %).  The beam
+modulus needs no run: by similarity (exact) every stress scales with E_b and no strain moves, so its
+column is 1 for E and UCS and 0 for strains, ratios and Poisson's ratio.
+
+Features (rows, logs): E (the target's kind), Poisson's ratio, UCS, peak strain, the crack
+initiation ratio sigma_ci / UCS and (when the fit runs the Brazilian check) BTS.  ``S[i, j] = d log f_i / d log p_j``.
+
+Laplace / Gauss-Newton covariance of the log parameters: ``C = (J^T W J + I / prior^2)^-1`` over the
+targeted rows, with ``W^-1`` the covariance of the target misfit: the seed covariance of the seed-mean
+features (the members' covariance / K) plus the lab scatter of each target (its published spread,
+when the targets give one).  ``prior`` (1: a factor e either way) only keeps ``C`` finite; a parameter
+whose posterior standard deviation is more than half the prior's was not determined by the targets
+(they shrank its uncertainty by less than half) and is reported *not identifiable*, never as fitted;
+so is every direction of parameter space along which the same holds (e.g. the ratio of the two
+thresholds when only E and UCS are targets).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from bpmjax.scenes.ucs import candidate_params
+
+from .ensemble import SeedEnsemble
+
+FEATURES = ("young", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa")
+#: the target (``SummaryTargets`` attribute) of each feature that has one
+TARGET_OF = {"young": "young_gpa", "poisson": "poisson", "ucs_mpa": "ucs_mpa", "peak_strain": "peak_strain",
+             "crack_initiation_ratio": "crack_initiation_ratio", "bts_mpa": "bts_mpa"}
+#: features that scale with the beam modulus (stresses and moduli); the rest do not move with it
+STRESSES = ("young", "ucs_mpa", "bts_mpa")
+STEP = 0.1  # log step of the forward differences
+PRIOR = 1.0  # prior standard deviation of each log parameter (keeps C finite)
+IDENTIFIED = 0.5  # posterior / prior standard deviation above which a parameter is not identifiable
+
+
+def _values(summary: dict, young_key: str, per_seed: bool):
+    """The features of a hard check's summary: (F,) of the means, or (K, F) of the seeds."""
+    if per_seed:
+        sm = summary.get("seed_metrics")
+        if not sm:
+            return None
+        ucs = np.asarray(sm["ucs_mpa"], float)
+        cols = [np.asarray(sm[young_key]), np.asarray(sm["poisson"]), ucs, np.asarray(sm["peak_strain"]),
+                np.asarray(sm["crack_initiation_mpa"]) / ucs, np.asarray(sm.get("bts_mpa", np.full_like(ucs, np.nan)))]
+        return np.stack(cols, axis=1)
+    return np.array([summary[young_key], summary["poisson"], summary["ucs_mpa"], summary["peak_strain"],
+                     summary["crack_initiation_mpa"] / summary["ucs_mpa"], summary.get("bts_mpa", math.nan)], float)
+
+
+def features(summary: dict, young_key: str = "young_gpa") -> dict:
+    """{feature: value} of a hard check (moduli GPa, UCS MPa, strains and ratios as fractions)."""
+    return dict(zip(FEATURES, (float(v) for v in _values(summary, young_key, False))))
+
+
+def _log(v):
+    v = np.asarray(v, float)
+    return np.where(v > 0, np.log(np.where(v > 0, v, 1.0)), np.nan)
+
+
+def sensitivity(base: dict, perturbed: dict, names, young_key: str = "young_gpa", step: float = STEP) -> np.ndarray:
+    """S (F, P): d log feature / d log parameter for ``names``; ``perturbed[name]`` is the summary of the check at
+    that parameter times e^step (the same seeds as ``base``).  ``youngs_modulus`` needs none (similarity)."""
+    f0 = _log(_values(base, young_key, False))
+    cols = []
+    for name in names:
+        if name == "youngs_modulus":
+            cols.append(np.array([1.0 if f in STRESSES else 0.0 for f in FEATURES]))
+        else:
+            cols.append((_log(_values(perturbed[name], young_key, False)) - f0) / step)
+    return np.stack(cols, axis=1)
+
+
+def seed_covariance(summary: dict, young_key: str = "young_gpa") -> np.ndarray | None:
+    """(F, F) covariance of the seed-mean log features: the seeds' covariance / K (None with one seed)."""
+    per = _values(summary, young_key, True)
+    if per is None or per.shape[0] < 2:
+        return None
+    return np.cov(_log(per), rowvar=False, ddof=1) / per.shape[0]
+
+
+def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR) -> dict:
+    """The covariance of the log parameters from the targeted ``rows`` of ``S`` and their misfit covariance ``noise``
+    (len(rows) square): {"covariance", "sigma_log" {name: sd}, "identifiable" {name: bool}, "unidentified"
+    [{"direction" {name: weight}, "sigma_log"}], "condition"}."""
+    rows = list(rows)
+    J = S[rows][:, :]
+    ok = np.all(np.isfinite(J), axis=1)
+    J, noise = J[ok], noise[np.ix_(ok, ok)]
+    P = len(names)
+    fisher = J.T @ np.linalg.solve(noise, J) if len(J) else np.zeros((P, P))
+    cov = np.linalg.inv(fisher + np.eye(P) / prior**2)
+    sd = np.sqrt(np.diag(cov))
+    lam, vec = np.linalg.eigh(cov)
+    unidentified = []
+    for k in range(P):
+        if math.sqrt(lam[k]) > IDENTIFIED * prior:
+            v = vec[:, k] * np.sign(vec[np.argmax(np.abs(vec[:, k])), k])
+            unidentified.append({"direction": {n: float(w) for n, w in zip(names, v)}, "sigma_log": float(math.sqrt(lam[k]))})
+    white = np.linalg.cholesky(np.linalg.inv(noise)).T @ J if len(J) else J
+    sv = np.linalg.svd(white, compute_uv=False) if len(J) else np.zeros(0)
+    sv = np.concatenate([sv, np.zeros(P - len(sv))])  # fewer targets than parameters: zero singular values
+    return {"covariance": cov.tolist(), "sigma_log": {n: float(s) for n, s in zip(names, sd)},
+            "identifiable": {n: bool(s <= IDENTIFIED * prior) for n, s in zip(names, sd)},
+            "unidentified": unidentified,
+            "singular_values": sv.tolist(),
+            "condition": float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf")}
+
+
+def mean_curve_derivative(setup, name: str, seeds, step: float = STEP, central: bool = False, threads=None) -> dict:
+    """d (mean stress, MPa) / d log ``name`` at every point of the seed-mean curve of ``setup`` (hard breakage): a
+    forward (or ``central``) difference of the ensemble over ``seeds`` at the set-up's value times e^(+-step), the
+    same seeds at both points.  Returns {"axial_strain", "derivative", "stress" (the mean curve at the set-up's
+    value, or the mean of the two for a central difference)} on the points all the runs share."""
+    v0 = float(np.asarray(getattr(setup.params, name))[0])
+
+    def curve(factor):
+        s = setup if factor == 1.0 else setup.with_params(candidate_params(setup, {name: v0 * factor}))
+        return SeedEnsemble(s, seeds, threads).run().curve
+
+    hi = curve(math.exp(step))
+    lo = curve(math.exp(-step) if central else 1.0)
+    n = min(len(hi["axial_stress_MPa"]), len(lo["axial_stress_MPa"]))
+    d = (hi["axial_stress_MPa"][:n] - lo["axial_stress_MPa"][:n]) / ((2.0 if central else 1.0) * step)
+    stress = 0.5 * (hi["axial_stress_MPa"][:n] + lo["axial_stress_MPa"][:n]) if central else lo["axial_stress_MPa"][:n]
+    return {"axial_strain": lo["axial_strain"][:n], "derivative": d, "stress": stress}
