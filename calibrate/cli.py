@@ -55,7 +55,8 @@ def _cmd_fit(args) -> int:
     specimen = load_specimen(cfg, args.specimen)
     fit = [k for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
            if k in args.fit.split(",")]
-    opts = FitOptions(fit=fit, iterations=args.iterations, seeds=args.seeds, threads=args.threads)
+    opts = FitOptions(fit=fit, iterations=args.iterations, seeds=args.seeds, threads=args.threads,
+                      tension_runs=args.tension_runs, uncertainty=not args.no_uncertainty)
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
           + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
@@ -149,13 +150,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit beam modulus and strength to a lab curve or to E / Poisson / UCS targets",
         description=(
             "Fit beam modulus, strain and angle thresholds (and the diameter ratio for Poisson's ratio) so that a "
-            "simulated UCS test matches the lab. Inputs: a curve (CSV: axial_strain or axial_strain_percent, "
-            "axial_stress_MPa, optional lateral_strain), summary targets (TOML [targets]: young_gpa, poisson, "
-            "ucs_mpa, peak_strain), or a shipped rock (--rock). With no inputs: Lac du Bonnet granite on the "
-            "default specimen. Outputs in DIR: params.json, summary.json (status; target / achieved / error of the "
-            "best quasi-static hard-breakage check), history.csv, fit.png, calibrated.toml, specimen.h5, and the "
-            "fit's records for --resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes "
-            "about 2 minutes on 2 CPU cores."
+            "simulated UCS test (and, for a bts_mpa target, a Brazilian test) matches the lab. Inputs: a curve (CSV: "
+            "axial_strain or axial_strain_percent, axial_stress_MPa, optional lateral_strain), summary targets (TOML "
+            "[targets]: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa), or a shipped rock (--rock). With no "
+            "inputs: Lac du Bonnet granite on the default specimen. Every hard check is the mean over --seeds "
+            "disorder seeds (default 8), each target judged on the mean of the seeds' figures. Outputs in DIR: "
+            "params.json (values, and +- 1 sd or 'not identifiable' for each fitted parameter), summary.json "
+            "(status; target / achieved / error / seed spread of the best quasi-static hard-breakage check; the "
+            "sensitivity matrix), history.csv, fit.png, calibrated.toml, specimen.h5, and the fit's records for "
+            "--resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes about 4 minutes on 2 "
+            "CPU cores."
         ),
         epilog=(
             "Exit codes: 0 every reachable target met; 2 bad input (the message names the file, key or line); 3 a "
@@ -166,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     f.add_argument("--curve", help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent)")
-    f.add_argument("--targets", help="summary targets (TOML, [targets] young_gpa / poisson / ucs_mpa / peak_strain)")
+    f.add_argument("--targets", help="summary targets (TOML, [targets] young_gpa / poisson / ucs_mpa / peak_strain / bts_mpa)")
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
@@ -180,6 +184,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "(1: one seed, as before; the cost grows as K / cores)")
     f.add_argument("--threads", type=_positive_int, default=None,
                    help="seeds run at once (default: one per core; the results do not depend on it)")
+    f.add_argument("--tension-runs", type=_positive_int, default=4,
+                   help="Brazilian checks at most for a BTS target (bts_mpa; the strain threshold; default 4)")
+    f.add_argument("--no-uncertainty", action="store_true",
+                   help="skip the sensitivity matrix and the parameters' standard deviations at the end (saves one "
+                   "hard check per fitted threshold)")
     f.add_argument("--out", required=True, help="output directory")
     f.add_argument("--resume", action="store_true",
                    help="continue an interrupted fit in DIR (fit_state.npz, fit_runs.json) with the same inputs: "

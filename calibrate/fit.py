@@ -77,6 +77,8 @@ METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa")
 NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
+# the least |d log BTS / d log strain_threshold| the tension stage steps on (below it BTS is set by something else)
+MIN_TENSION_SLOPE = 0.1
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
                "bts_mpa": "BTS"}
@@ -341,6 +343,7 @@ class Fitter:
         self._tension = None  # calibrate.tension.TensionCheck, built when first needed
         self._tension_stage = False  # set by the tension stage (and a resume past it): checks include BTS
         self._tension_counted = set()  # the Brazilian checks counted in the fit's cost (each once)
+        self.tension_slope = None  # d log BTS / d log strain_threshold as the tension stage measured it
 
     @property
     def values(self) -> dict:
@@ -725,6 +728,7 @@ class Fitter:
         target = self.targets.bts_mpa
         x_prev = r_prev = None
         slope = 1.0
+        start = dict(values)
         for n in range(max(1, self.options.tension_runs)):
             t = self.tension_run(values)
             n_new = self._count_tension(values)
@@ -735,7 +739,18 @@ class Fitter:
             if self._within("bts_mpa", t["bts_mpa"], target) or n + 1 == self.options.tension_runs:
                 break
             if x_prev is not None and x != x_prev:
-                slope = float(np.clip((r - r_prev) / (x - x_prev), 0.1, 3.0))
+                measured = (r - r_prev) / (x - x_prev)
+                if abs(measured) < MIN_TENSION_SLOPE:
+                    # measured at the main job's point: d log BTS / d log eps_th = 0.000, 1.01 for the angle threshold
+                    # (the small disc crushes under the platens on the bending term instead of splitting): no step
+                    # in the strain threshold can meet BTS; said, and the scaling stage's point kept
+                    self.tension_slope = float(measured)
+                    self.log(f"BTS does not move with the strain threshold here (d log BTS / d log strain_threshold = "
+                             f"{measured:.3f}): the BTS target cannot be met by it; the scaling stage's point is kept")
+                    values = start
+                    break
+                slope = float(np.clip(measured, MIN_TENSION_SLOPE, 3.0))
+                self.tension_slope = float(measured)
             x_prev, r_prev = x, r
             values = dict(values, strain_threshold=float(np.clip(math.exp(x - np.clip(r / slope, -1.0, 1.0)),
                                                                 *BOUNDS["strain_threshold"])))
@@ -1158,6 +1173,8 @@ class Fitter:
                                    f"(--fit); reported, not judged")
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
+            if key == "bts_mpa" and self.tension_slope is not None:
+                entry["d_log_bts_d_log_strain_threshold"] = self.tension_slope  # as the tension stage measured it
             metrics[key] = entry
         for key in self.not_fitted:
             metrics[key] = {"target": getattr(t, key), "achieved": None, "relative_error": None,

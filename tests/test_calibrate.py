@@ -251,11 +251,14 @@ def test_fit_state_round_trips_whole(specimen, tmp_path):
 
 
 @pytest.mark.slow  # 155 s (a whole fit); the fast young_kind and soft-secant tests stay; benchmarks/validation.py runs it
-def test_a_secant_target_is_judged_against_the_secant_modulus(specimen, tmp_path):
+def test_a_secant_target_is_judged_against_the_secant_modulus(medium, tmp_path):
     """young_kind = "secant": the scaling stage, the tolerance and the report use the hard run's
     secant modulus (young_secant_gpa), not its tangent (young_gpa)."""
     targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, young_kind="secant")
-    f = fitter(specimen, targets, iterations=0, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    # the 242-sphere specimen at 0.15 m/s (quasi-static from the first check): on the 84-sphere one the scaling
+    # wandered through dynamic runs (platen stresses 143-200 % apart) to thresholds 50x smaller and a run stopped
+    # by the energy check at its first contact (session 8)
+    f = fitter(medium, targets, config=SLOWER, iterations=0, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     summary, params, final = f.run(str(tmp_path), progress=False)
     e = summary["metrics"]["young_gpa"]
     s = final.summary
@@ -407,14 +410,14 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
 
 
 class _StandInTension:
-    """The Brazilian check in closed form: BTS = 8 MPa x (E_b / e0) x (eps_th / s0)^0.8, quasi-static."""
+    """The Brazilian check in closed form: BTS = 8 MPa x (E_b / e0) x (eps_th / s0)^a (a = 0.8), quasi-static."""
 
-    def __init__(self, e0, s0):
-        self.e0, self.s0, self.calls = e0, s0, 0
+    def __init__(self, e0, s0, a=0.8):
+        self.e0, self.s0, self.a, self.calls = e0, s0, a, 0
 
     def run(self, values, seeds, speed_factor=1.0):
         self.calls += 1
-        bts = 8.0 * values["youngs_modulus"] / self.e0 * (values["strain_threshold"] / self.s0) ** 0.8
+        bts = 8.0 * values["youngs_modulus"] / self.e0 * (values["strain_threshold"] / self.s0) ** self.a
         return {"bts_mpa": bts, "quasi_static": True, "quasi_static_error": 0.01, "seeds": list(seeds)}
 
 
@@ -437,6 +440,22 @@ def test_a_bts_target_is_met_by_the_strain_threshold(specimen, tmp_path):
     assert m["bts_mpa"]["achieved"] == pytest.approx(expect, rel=1e-9)
     assert 1 <= f._tension.calls <= f.options.tension_runs + 4
     assert all(params[n]["identifiable"] for n in ("youngs_modulus", "strain_threshold", "angle_threshold"))
+
+
+def test_a_bts_the_strain_threshold_does_not_move_is_reported_missed(specimen, tmp_path):
+    """As measured on the small disc (d log BTS / d log eps_th = 0.000): the tension stage measures the slope after
+    one step, stops, keeps the scaling stage's point, and the fit says BTS is missed (exit code 4's status) with the
+    slope it measured."""
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=12.0)
+    f = _stand_in_fitter(specimen, targets, runs=4)
+    s0 = f.values["strain_threshold"]
+    f._tension = _StandInTension(f.values["youngs_modulus"], s0, a=0.0)
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert not summary["converged"] and "bts_mpa" in summary["status"]
+    bts = summary["metrics"]["bts_mpa"]
+    assert bts["status"] == "outside tolerance" and bts["d_log_bts_d_log_strain_threshold"] == pytest.approx(0.0, abs=1e-12)
+    assert params["strain_threshold"]["value"] == s0  # the first step reverted
+    assert summary["metrics"]["ucs_mpa"]["status"] == "within tolerance"
 
 
 def test_a_bts_target_without_the_strain_threshold_is_reported_not_fitted(specimen, tmp_path):
