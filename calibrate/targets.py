@@ -390,8 +390,8 @@ class SummaryTargets:
 
     young_gpa: Young's modulus, GPa (``young_kind``: "tangent" at 50 % of peak, or "secant" 0–50 %).
     poisson: Poisson's ratio (0 < nu < 0.5).  ucs_mpa: peak stress, MPa.  peak_strain: fraction.
-    bts_mpa: Brazilian tensile strength 2 P_max / (pi D t), MPa (``bpmjax brazilian``; the UCS fit does not
-    fit it).
+    bts_mpa: Brazilian tensile strength 2 P_max / (pi D t), MPa (``bpmjax brazilian``; the fit's tension stage,
+    ``calibrate.tension``).
     weight / tolerance: per metric (keys from ``METRICS``); filled with DEFAULT_WEIGHT / DEFAULT_TOLERANCE
     for each given metric.  tolerance is relative (0.03 = within 3 %).  spread: published +/- scatter of
     a metric, in its own unit, where known.  source: where the figures come from.

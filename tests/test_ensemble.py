@@ -51,8 +51,7 @@ def test_a_member_has_the_draws_of_a_build_with_its_seed(specimen):
 
 
 def test_each_member_is_the_single_run_of_its_seed(ensemble, singles):
-    """Member k's curve is run_ucs's for seed k up to where that run stopped (the ensemble runs until every seed
-    has failed), and its metrics are that run's."""
+    """Member k's curve is run_ucs's for seed k, built from a config with that seed, and its metrics are that run's."""
     assert len({round(r.summary["ucs_mpa"], 6) for r in singles}) == len(SEEDS)  # the seeds do differ
     for k, r in enumerate(singles):
         n = len(r.curve["axial_stress_MPa"])
@@ -76,7 +75,9 @@ def test_the_figures_are_means_over_the_seeds_with_their_spread(ensemble, single
     assert s["quasi_static"] == all(r.summary["quasi_static"] for r in singles)
     # the mean curve: point by point over the members, with its band
     c = ensemble.curve
-    members = np.array([m["axial_stress_MPa"] for m in ensemble.members])
+    n = min(len(m["axial_stress_MPa"]) for m in ensemble.members)  # the points every seed has
+    assert len(c["axial_stress_MPa"]) == n
+    members = np.array([m["axial_stress_MPa"][:n] for m in ensemble.members])
     np.testing.assert_allclose(c["axial_stress_MPa"], members.mean(0), rtol=1e-12)
     np.testing.assert_allclose(c["axial_stress_sd_MPa"], members.std(0, ddof=1), rtol=1e-9, atol=1e-12)
     # its peak is below the mean of the peaks (the seeds peak at different strains)
