@@ -35,6 +35,17 @@ from _machine import machine_info, write_json  # noqa: E402
 STRAIN = 0.003
 
 
+
+def rebonded(base, gap: float):
+    """The packing ``base`` bonded at gap tolerance ``gap``: (specimen, coordination number 2 B / N)."""
+    from bpmjax.packing.bonding import bond_pairs
+    from bpmjax.packing.specimen import Specimen
+
+    pairs = bond_pairs(base.positions, base.radii, gap_tolerance=gap)
+    spec = Specimen(positions=base.positions, radii=base.radii, layer=base.layer, beam_pairs=pairs,
+                    attrs=dict(base.attrs, gap_tolerance=gap))
+    return spec, 2.0 * len(pairs) / len(base.radii)
+
 def elastic_poisson(cfg, specimen, beta: float, speed: float, strain: float = STRAIN, precision: str = "float64",
                     volumetric: float | None = None, details: dict | None = None):
     """nu, E (GPa) and the quasi-static error of an elastic run at diameter ratio ``beta`` and ``speed`` m/s.
@@ -77,8 +88,6 @@ def core_strains(x0, x, fraction: float = 0.6) -> dict:
 def main_volumetric(args, cfg, base, kappas) -> int:
     """nu and E over kappa of the volumetric term (issue #14 item 6): gap tolerances x diameter ratios x kappas."""
     from bpmjax.core.errors import SimulationError
-    from bpmjax.packing.bonding import bond_pairs
-    from bpmjax.packing.specimen import Specimen
 
     gaps = tuple(float(g) for g in (args.gaps or "0.2").split(","))
     betas = tuple(_ratio(b) for b in (args.betas or "1/6,1/3").split(","))
@@ -87,10 +96,7 @@ def main_volumetric(args, cfg, base, kappas) -> int:
     cases = []
     t_all = time.perf_counter()
     for gap in gaps:
-        pairs = bond_pairs(base.positions, base.radii, gap_tolerance=gap)
-        spec = Specimen(positions=base.positions, radii=base.radii, layer=base.layer, beam_pairs=pairs,
-                        attrs=dict(base.attrs, gap_tolerance=gap))
-        coordination = 2.0 * len(pairs) / len(base.radii)
+        spec, coordination = rebonded(base, gap)
         for beta in betas:
             for speed in speeds:
                 for kappa in kappas:
@@ -101,7 +107,7 @@ def main_volumetric(args, cfg, base, kappas) -> int:
                                                                  details)
                     except SimulationError as err:  # recorded, not hidden
                         nu = young = qs = float("nan")
-                        n_beams, failed = len(pairs), str(err)
+                        n_beams, failed = len(spec.beam_pairs), str(err)
                     row = dict(gap_tolerance=gap, coordination=coordination, n_beams=n_beams, diameter_ratio=beta,
                                platen_speed_m_s=speed, volumetric_stiffness=kappa, poisson=nu, young_gpa=young,
                                quasi_static_error=qs, seconds=time.perf_counter() - t0, load_avg_1min=os.getloadavg()[0],
@@ -130,8 +136,6 @@ def main(argv=None) -> int:
 
     jax.config.update("jax_enable_x64", True)
     from bpmjax.core.errors import SimulationError
-    from bpmjax.packing.bonding import bond_pairs
-    from bpmjax.packing.specimen import Specimen
     from bpmjax.scenes.ucs import load_config, load_specimen
     from calibrate.defaults import DEFAULT_CONFIG
 
@@ -161,10 +165,7 @@ def main(argv=None) -> int:
     cases = []
     t_all = time.perf_counter()
     for gap in gaps:
-        pairs = bond_pairs(base.positions, base.radii, gap_tolerance=gap)
-        spec = Specimen(positions=base.positions, radii=base.radii, layer=base.layer, beam_pairs=pairs,
-                        attrs=dict(base.attrs, gap_tolerance=gap))
-        coordination = 2.0 * len(pairs) / len(base.radii)
+        spec, coordination = rebonded(base, gap)
         for beta in betas:
             for speed in speeds:
                 t0 = time.perf_counter()
@@ -173,7 +174,7 @@ def main(argv=None) -> int:
                     failed = None
                 except SimulationError as err:  # recorded, not hidden: the case is reported as failed
                     nu = young = qs = float("nan")
-                    n_beams, failed = len(pairs), str(err)
+                    n_beams, failed = len(spec.beam_pairs), str(err)
                     print(f"gap {gap:g} beta {beta:.4f} speed {speed:g}: run stopped: {err}", flush=True)
                 row = dict(gap_tolerance=gap, coordination=coordination, n_beams=n_beams, diameter_ratio=beta,
                            platen_speed_m_s=speed, poisson=nu, young_gpa=young, quasi_static_error=qs,
