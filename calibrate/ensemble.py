@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import math
 import os
 import time
 from typing import Sequence
@@ -56,6 +57,43 @@ def seed_model(model, seed: int):
                                                               beam_u_angle=jnp.asarray(u[1].astype(dtype))))
 
 
+def distinct_seeds(seeds) -> list:
+    """``seeds`` as a list of ints, refused unless there is at least one and none repeats."""
+    out = [int(s) for s in seeds]
+    if len(out) < 1 or len(set(out)) != len(out):
+        raise ValueError(f"seeds must be distinct, at least one; got {out}")
+    return out
+
+
+def run_members(member, n: int, threads: int, progress: bool = False, what: str = "seeds") -> list:
+    """``[member(k) for k in range(n)]``, ``threads`` at a time (one per core by default: on CPU separate runs in
+    threads beat a ``vmap``, see the module docstring); the order kept, so the results do not depend on ``threads``."""
+    bar = tqdm(total=n, desc=what, unit="seed", disable=not progress, leave=False)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(1, min(threads, n))) as pool:
+        futures = [pool.submit(member, k) for k in range(n)]
+        out = []
+        for f in futures:
+            out.append(f.result())
+            bar.update(1)
+    bar.close()
+    return out
+
+
+def add_seed_figures(out: dict, per: list, metrics) -> dict:
+    """Into ``out``: ``seed_metrics`` {metric: [one per seed]} of the members' summaries ``per``, each metric as its
+    mean over the seeds (a lab figure is the mean over specimens of each one's), ``seed_spread`` (standard deviation
+    over the seeds, ddof 1; 0 for one seed), ``seed_quasi_static_error`` and ``quasi_static_error``, the worst seed's
+    (every member must pass the scene's check; NaN, nothing to judge, is not a failure).  Returns ``out``."""
+    out["seed_metrics"] = {k: [float(p[k]) for p in per] for k in metrics}
+    for k, v in out["seed_metrics"].items():
+        out[k] = float(np.mean(v))
+    out["seed_spread"] = {k: (float(np.std(v, ddof=1)) if len(v) > 1 else 0.0) for k, v in out["seed_metrics"].items()}
+    out["seed_quasi_static_error"] = [float(p["quasi_static_error"]) for p in per]
+    errors = [e for e in out["seed_quasi_static_error"] if not math.isnan(e)]
+    out["quasi_static_error"] = float(max(errors)) if errors else float("nan")
+    return out
+
+
 @dataclasses.dataclass
 class EnsembleResult:
     """The ensemble's mean curve (``curve``: CURVE_COLUMNS plus ``axial_stress_sd_MPa`` and ``lateral_strain_sd``,
@@ -80,9 +118,7 @@ class SeedEnsemble:
         if not setup.model.spec.disorder:
             raise ValueError("a seed ensemble needs disorder: set [beams] weibull_modulus in the UCS config")
         self.setup = setup
-        self.seeds = [int(s) for s in seeds]
-        if len(self.seeds) < 1 or len(set(self.seeds)) != len(self.seeds):
-            raise ValueError(f"seeds must be distinct, at least one; got {self.seeds}")
+        self.seeds = distinct_seeds(seeds)
         self.threads = max(1, min(threads or default_threads(), len(self.seeds)))
         self.models = [seed_model(setup.model, s) for s in self.seeds]
 
@@ -95,15 +131,7 @@ class SeedEnsemble:
         """Every member to its own stop point (each exactly its single run); the mean curve over the points
         every member has (up to the first member's stop)."""
         t0 = time.perf_counter()
-        bar = tqdm(total=len(self.seeds), desc=f"ucs x {len(self.seeds)} seeds", unit="seed", disable=not progress,
-                   leave=False)
-        with concurrent.futures.ThreadPoolExecutor(max_workers=self.threads) as pool:
-            futures = [pool.submit(self.member, k) for k in range(len(self.seeds))]
-            runs = []
-            for f in futures:
-                runs.append(f.result())
-                bar.update(1)
-        bar.close()
+        runs = run_members(self.member, len(self.seeds), self.threads, progress, f"ucs x {len(self.seeds)} seeds")
         return self._result(runs, time.perf_counter() - t0, quasi_static)
 
     def _result(self, runs: list, wall: float, quasi_static: str) -> EnsembleResult:
@@ -124,17 +152,10 @@ class SeedEnsemble:
         of_mean = summarize(setup, curve, steps, wall)
         summary = dict(of_mean)
         summary["seeds"] = list(self.seeds)
-        summary["seed_metrics"] = {k: [float(p[k]) for p in per] for k in SPREAD_METRICS}
-        # a lab figure is the average over specimens of each one's metric: so is the ensemble's (the peak of the
-        # mean curve is lower, the members peaking at other strains; it is kept as mean_curve)
-        for k, v in summary["seed_metrics"].items():
-            summary[k] = float(np.mean(v))
-        summary["seed_spread"] = {k: (float(np.std(v, ddof=1)) if len(v) > 1 else 0.0)
-                                  for k, v in summary["seed_metrics"].items()}
+        # the metrics: means over the seeds (the peak of the mean curve is lower, the members peaking at other
+        # strains; it is kept as mean_curve)
+        add_seed_figures(summary, per, SPREAD_METRICS)
         summary["mean_curve"] = {k: float(of_mean[k]) for k in SPREAD_METRICS}
-        # every member must be quasi-static by the scene's own check: the worst one's error is the ensemble's
-        summary["seed_quasi_static_error"] = [float(p["quasi_static_error"]) for p in per]
-        summary["quasi_static_error"] = float(np.max(summary["seed_quasi_static_error"]))
         judge_quasi_static(summary, "UCS (the worst seed): top and bottom platen stresses", setup.speed, quasi_static)
         summary["units"] += ("; metrics: means over the seeds of each seed's metric; seed_spread: their standard "
                              "deviation over the seeds, in each metric's unit; mean_curve: the metrics of the mean curve")

@@ -1099,8 +1099,7 @@ class Fitter:
         """Covariance of the log misfit of targets ``keys`` (``calibrate.sensitivity``): the seed covariance of the
         seed-mean figures plus each target's lab scatter ((spread / value)^2); a target with neither counts with
         its tolerance as its standard deviation."""
-        feats = [sens.FEATURES[[sens.TARGET_OF[f] for f in sens.FEATURES].index(k)] for k in keys]
-        idx = [sens.FEATURES.index(f) for f in feats]
+        idx = [sens.ROW[k] for k in keys]
         seed = sens.seed_covariance(summary, self.young_key)
         cov = np.zeros((len(keys), len(keys))) if seed is None else seed[np.ix_(idx, idx)]
         for i, k in enumerate(keys):
@@ -1131,8 +1130,8 @@ class Fitter:
             self.log(f"sensitivity: {n} x{math.exp(sens.STEP):.3f}: E = {self.achieved(res.summary, 'young_gpa'):.2f} GPa, "
                      f"UCS = {res.summary['ucs_mpa']:.1f} MPa")
         S = sens.sensitivity(final.summary, perturbed, names, self.young_key)
-        keys = [k for k in self._judged(state.reachable) if k in sens.TARGET_OF.values()]
-        rows = [[sens.TARGET_OF[f] for f in sens.FEATURES].index(k) for k in keys]
+        keys = [k for k in self._judged(state.reachable) if k in sens.ROW]
+        rows = [sens.ROW[k] for k in keys]
         lap = sens.laplace(S, rows, names, self.noise(final.summary, keys))
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else

@@ -36,6 +36,8 @@ FEATURES = ("young", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_rati
 #: the target (``SummaryTargets`` attribute) of each feature that has one
 TARGET_OF = {"young": "young_gpa", "poisson": "poisson", "ucs_mpa": "ucs_mpa", "peak_strain": "peak_strain",
              "crack_initiation_ratio": "crack_initiation_ratio", "bts_mpa": "bts_mpa"}
+#: the row of S of each target key
+ROW = {TARGET_OF[f]: i for i, f in enumerate(FEATURES)}
 #: features that scale with the beam modulus (stresses and moduli); the rest do not move with it
 STRESSES = ("young", "ucs_mpa", "bts_mpa")
 STEP = 0.1  # log step of the forward differences

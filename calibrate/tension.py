@@ -19,7 +19,6 @@ threads beat a ``vmap``, ``calibrate.ensemble``).  Each member stops when its ow
 """
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import math
 import time
@@ -31,7 +30,7 @@ from bpmjax.core import engine
 from bpmjax.scenes import brazilian as bz
 from bpmjax.scenes.ucs import UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static
 
-from .ensemble import default_threads, seed_model
+from .ensemble import add_seed_figures, default_threads, distinct_seeds, run_members, seed_model
 
 #: the UCS config's [specimen] keys the disc is packed with (its file, a UCS cylinder, is not the disc)
 SPECIMEN_KEYS = ("r_min", "r_max", "seed", "refill", "gap_tolerance")
@@ -155,15 +154,12 @@ class TensionCheck:
         ``quasi_static_error`` (the worst seed's), ``status``; ``steps`` (the longest member's; ``seed_steps``
         each one's), ``wall_seconds`` (the whole check); the first seed's disc figures (``n_particles``,
         ``n_beams``, ``diameter_m``, ``thickness_m``, ``dt_s``) and the platen ``speed_m_s``."""
-        seeds = [int(s) for s in seeds]
-        if len(seeds) < 1 or len(set(seeds)) != len(seeds):
-            raise ValueError(f"seeds must be distinct, at least one; got {seeds}")
+        seeds = distinct_seeds(seeds)
         setup = self.setup(values, speed_factor)
         if not setup.model.spec.disorder and len(seeds) > 1:
             raise ValueError("several seeds need disorder: set [beams] weibull_modulus in the UCS config")
         t0 = time.perf_counter()
-        with concurrent.futures.ThreadPoolExecutor(max_workers=min(self.threads, len(seeds))) as pool:
-            members = list(pool.map(lambda s: self.member(setup, s), seeds))
+        members = run_members(lambda k: self.member(setup, seeds[k]), len(seeds), self.threads)
         wall = time.perf_counter() - t0
         per = [m.summary for m in members]
         first = per[0]
@@ -172,15 +168,7 @@ class TensionCheck:
         out["values"] = {k: float(v) for k, v in values.items()}
         out["speed_factor"] = float(speed_factor)
         out["seeds"] = seeds
-        out["seed_metrics"] = {k: [float(p[k]) for p in per] for k in SPREAD_METRICS}
-        for k, v in out["seed_metrics"].items():
-            out[k] = float(np.mean(v))
-        out["seed_spread"] = {k: (float(np.std(v, ddof=1)) if len(v) > 1 else 0.0)
-                              for k, v in out["seed_metrics"].items()}
-        out["seed_quasi_static_error"] = [float(p["quasi_static_error"]) for p in per]
-        # every member quasi-static: the worst one's error is the check's (NaN, nothing judged, is not a failure)
-        errors = [e for e in out["seed_quasi_static_error"] if not math.isnan(e)]
-        out["quasi_static_error"] = float(max(errors)) if errors else float("nan")
+        add_seed_figures(out, per, SPREAD_METRICS)
         judge_quasi_static(out, "Brazilian check (the worst seed): top and bottom platen forces", setup.speed, "ignore")
         out["seed_steps"] = [int(p["steps"]) for p in per]
         out["steps"] = max(out["seed_steps"])
