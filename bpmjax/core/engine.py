@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from bpmjax.core import beams, volumetric
+from bpmjax.core import beams, blastload, volumetric
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import quaternion as quat
 from bpmjax.core.errors import Error
@@ -74,8 +74,10 @@ class Loads(NamedTuple):
     internal: InternalLoads
     applied_force: Any  # (N,3) N, group loads + gravity; None when the spec has neither
     applied_torque: Any  # (N,3) N m, group torques; None when absent
-    damping_force: Any  # (N,3) N, local + viscous damping (zero when off)
+    damping_force: Any  # (N,3) N, local + viscous damping (zero when off), + the blast's dashpots
     damping_torque: Any  # (N,3) N m
+    pressure_force: Any = None  # (N,3) N, the borehole pressure (Spec.blast; part of applied_force)
+    dashpot_force: Any = None  # (N,3) N, the boundary dashpots (Spec.blast; part of damping_force)
 
 
 def internal_loads(model, params, state, position, quaternion, velocity, angular_velocity) -> InternalLoads:
@@ -140,11 +142,20 @@ def _total_loads(model, params, state, x, q, v, w, mass, inertia) -> Loads:
     inner = internal_loads(model, params, state, x, q, v, w)
     with jax.named_scope("applied"):
         f_app, t_app = _applied_loads(spec, params, topo, mass, x)
+        f_press = f_dash = None
+        if spec.blast is not None:
+            # the loads at the new configuration belong to its time, t + dt (t = 0 at rest: dt = 0 there)
+            f_press, f_support = blastload.applied(spec.blast, params.blast, x, state.time + params.dt)
+            f_blast = f_press + f_support
+            f_app = f_blast if f_app is None else f_app + f_blast
         force = inner.force if f_app is None else inner.force + f_app
         torque = inner.torque if t_app is None else inner.torque + t_app
     with jax.named_scope("damping"):
         f_damp, t_damp = _damping(spec, params, force, torque, v, w, mass, inertia)
-        return Loads(force + f_damp, torque + t_damp, inner, f_app, t_app, f_damp, t_damp)
+        if spec.blast is not None and spec.blast.dashpots:
+            f_dash = blastload.dashpot(params.blast, v)
+            f_damp = f_damp + f_dash
+        return Loads(force + f_damp, torque + t_damp, inner, f_app, t_app, f_damp, t_damp, f_press, f_dash)
 
 
 # ---------------------------------------------------------------- init / step
@@ -203,6 +214,7 @@ def _init(model, params, position, velocity, angular_velocity, quaternion, damag
         contact=cstate,
         wall_position=wall_position,
         wall_travel=wall_travel,
+        blast=None if spec.blast is None else blastload.init_state(spec.blast, params.blast, position),
     )
     mass, inertia = particle_mass(params, topo)
     # loads at t = 0 with the tangential springs as they are: dt = 0, so the contact stage
@@ -268,6 +280,11 @@ def step(model, params, state):
         else:
             w = state.angular_velocity
         v, w = _prescribe(spec, params, topo, v, w)
+        frozen = None
+        if spec.blast is not None and spec.blast.flight:
+            # frozen flyrock stays where it was frozen (bpmjax.core.blastload)
+            frozen = state.blast.frozen[:, None]
+            v, w = jnp.where(frozen, 0.0, v), jnp.where(frozen, 0.0, w)
         # drift
         x = state.position + dt * v
         if spec.rotation:
@@ -286,6 +303,18 @@ def step(model, params, state):
         v_new = v + (0.5 * dt) * force / mass[:, None]
         w_new = w + (0.5 * dt) * torque / inertia[:, None] if spec.rotation else w
         v_new, w_new = _prescribe(spec, params, topo, v_new, w_new)
+        blast_state = state.blast
+        if frozen is not None:
+            now = state.blast.frozen | blastload.outside(params.blast, x)
+            new_frozen = now & ~state.blast.frozen
+            e_frozen = 0.5 * jnp.sum(jnp.where(new_frozen, mass * jnp.sum(v_new**2, -1), 0.0))
+            if spec.rotation:
+                e_frozen = e_frozen + 0.5 * jnp.sum(jnp.where(new_frozen, inertia * jnp.sum(w_new**2, -1), 0.0))
+            speed = jnp.sqrt(jnp.sum(v_new**2, -1))
+            blast_state = blast_state._replace(
+                frozen=now, launch_speed=jnp.where(new_frozen, speed, blast_state.launch_speed),
+                frozen_kinetic=blast_state.frozen_kinetic + e_frozen)
+            v_new, w_new = jnp.where(now[:, None], 0.0, v_new), jnp.where(now[:, None], 0.0, w_new)
 
     with jax.named_scope("energy"):
         # energy bookkeeping (midpoint rule, v and w at the half step); contact damping is not
@@ -307,6 +336,13 @@ def step(model, params, state):
         if tot.applied_torque is not None and spec.rotation:
             p_ext = p_ext + jnp.sum(tot.applied_torque * 0.5 * (w + w_new))
         external_work = state.external_work + dt * p_ext
+        if spec.blast is not None:
+            # the parts of the blast loads, book-kept apart (they are in external_work and dissipated too)
+            if tot.pressure_force is not None:
+                blast_state = blast_state._replace(
+                    pressure_work=blast_state.pressure_work + dt * jnp.sum(tot.pressure_force * v_mid))
+            if tot.dashpot_force is not None:
+                blast_state = blast_state._replace(absorbed=blast_state.absorbed - dt * jnp.sum(tot.dashpot_force * v))
 
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(v_new))
     error = state.error | jnp.where(finite, 0, int(Error.NAN)).astype(jnp.int32) | inner.error
@@ -324,6 +360,7 @@ def step(model, params, state):
         dissipated=dissipated,
         external_work=external_work,
         contact=inner.contact,
+        blast=blast_state,
     )
     with jax.named_scope("measure"):
         broken = beams.broken_count(spec, new.damage) if spec.n_beams else jnp.zeros((), x.dtype)

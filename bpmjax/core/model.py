@@ -49,6 +49,7 @@ class Spec:
     precision: str = "float64"
     contacts: Any = None  # contact_stage.ContactSpec or None: no contact search compiled
     n_walls: int = 0
+    blast: Any = None  # core.blastload.BlastSpec or None: the blast loads (borehole pulse, dashpots, flyrock)
 
     def __post_init__(self):
         if self.breakage not in BREAKAGE_MODES:
@@ -108,6 +109,7 @@ class Params(NamedTuple):
     # (M,) kappa: the volumetric term's bulk stiffness K_v = kappa E_b per particle material (used when
     # Spec.volumetric; make_params always fills it, 0 by default)
     volumetric_stiffness: Any = None
+    blast: Any = None  # core.blastload.BlastParams (used when Spec.blast)
 
 
 class State(NamedTuple):
@@ -131,6 +133,7 @@ class State(NamedTuple):
     # position of 24 mm in float32 rounds each 8.6-ulp increment the same way (2.4 % short after
     # 30,000 steps); added to a travel that starts at 0 the rounding stays below 0.1 %
     wall_travel: Any = None
+    blast: Any = None  # core.blastload.BlastState (when Spec.blast): pressure work, absorbed energy, flyrock
 
 
 @functools.partial(jax.tree_util.register_dataclass, data_fields=["topology"], meta_fields=["spec"])

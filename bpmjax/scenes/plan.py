@@ -136,7 +136,7 @@ def _check_scales_quietly(plan: Plan, model, params, state):
     prec = spec.precision
     largest = float(np.finfo(np.dtype(spec.dtype)).max)
     arrays = [(_PARAM_KEYS.get(name, name), value) for name, value in params._asdict().items()
-              if name not in ("contact", "walls")]
+              if name not in ("contact", "walls", "blast")]
     if params.contact is not None:
         arrays += [(f"[contacts] {name}", value) for name, value in params.contact._asdict().items()]
     if params.walls is not None:  # a rigid wall's modulus is inf
