@@ -83,7 +83,9 @@ QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the 
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
                "bts_mpa": "BTS"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
-DIAMETER_RATIO_RANGE = (1.0 / 12.0, 1.0 / 3.0)
+# measured on the gauge, the default job's specimen gives Poisson's ratios 0.37 (1/12) to 0.24 (1/3) and 0.14 (1/2);
+# 1/2 is the stubbiest beam kept (Euler-Bernoulli beams neglect shear deformation, which grows with d/L)
+DIAMETER_RATIO_RANGE = (1.0 / 12.0, 1.0 / 2.0)
 HISTORY_COLUMNS = ("iteration", "loss", "grad_norm", "seconds", "temperature", "youngs_modulus_pa", "strain_threshold",
                    "angle_threshold", "diameter_ratio", "ucs_mpa", "young_gpa", "poisson", "peak_strain")
 
@@ -121,6 +123,9 @@ def _tolerance(targets, key) -> float:
     return float(targets.tolerance.get(key, 0.03))
 
 
+#: platen travel per gauge strain at the peak assumed before a hard run has measured it (3: above the 2.8 of
+#: the default job's specimen, so that the run reaches the peak)
+PLATEN_PER_GAUGE = 3.0
 DERIVED_PEAK_WEIGHT = 0.3  # a peak strain not given is estimated (1.2 UCS/E) and only nudges the fit
 
 
@@ -553,6 +558,19 @@ class Fitter:
         for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
         return float(summary.get(self.young_key if key == "young_gpa" else key, math.nan))
 
+    def _platen_end(self, state: FitState) -> float:
+        """The platen strain a gradient-stage run goes to: ``past_peak`` x the peak target, which is a strain of
+        the metrics' measure (the gauge's by default), times the platen travel per gauge strain at the peak of
+        the scale stage's last hard run (the end layers take a share of the travel that depends on the
+        specimen: 2.8x the gauge's on the default job), or ``PLATEN_PER_GAUGE`` before any."""
+        end = self.options.past_peak * self.peak_target
+        if self.base_config["loading"]["strain_measure"] == "platen":
+            return end
+        h = state.scale_history[-1] if state.scale_history else None
+        if h is not None and h.get("platen_peak_strain", 0) > 0 and h["peak_strain"] > 0:
+            return end * h["platen_peak_strain"] / h["peak_strain"]
+        return end * PLATEN_PER_GAUGE
+
     def _problem(self, values, breakage="soft", strain_end=None, speed_factor=1.0):
         setup = self.ucs_setup(values, breakage, speed_factor)
         end = strain_end or self.options.past_peak * self.peak_target
@@ -578,7 +596,7 @@ class Fitter:
                 return tuple(self._runs[key]["poisson_and_modulus"])
             prob = self._problem(v, "off", strain_end=0.5 * self.peak_target)
             out = jax.jit(prob.curve)({"youngs_modulus": jnp.asarray(v["youngs_modulus"])})
-            eps = prob.strain_grid()
+            eps = np.asarray(prob.metric_strain(out))
             stress, lat = np.asarray(out["axial_stress_MPa"]), np.asarray(out["lateral_strain"])
             sel = eps > 0.2 * eps[-1]
             found = float(-np.polyfit(eps[sel], lat[sel], 1)[0]), float(np.polyfit(eps[sel], stress[sel], 1)[0])
@@ -673,7 +691,9 @@ class Fitter:
                 row = {"run": len(rows) + 1, **{k: state.values[k] for k in scaled},
                        **{k: float(s[k]) for k in dict.fromkeys(("young_gpa", self.young_key, "ucs_mpa", "peak_strain",
                                                                  "poisson", "quasi_static_error"))},
-                       "platen_speed_factor": state.speed_factor}
+                       "platen_speed_factor": state.speed_factor,
+                       # the platen's strain at the peak (the gradient stage's run must reach it: _platen_end)
+                       "platen_peak_strain": float(s.get("platen_strain_metrics", s)["peak_strain"])}
                 rows.append(row)
                 state = state._replace(scale_history=list(rows))
                 self.log(f"{label}: E = {young:.2f} GPa ({self.targets.young_kind}), UCS = {s['ucs_mpa']:.1f} MPa, "
@@ -759,17 +779,17 @@ class Fitter:
         return state
 
     # ------------------------------------------------------------ stage 3: gradients
-    def loss_fn(self, prob, grid_stress=None, values=None):
+    def loss_fn(self, prob, curve=None, values=None):
         """The gradient stage's loss ``loss(u, temperature, bias) -> (value, aux)`` on ``prob``; the
-        parameters not fitted by gradient are those of ``values`` (default: the state's)."""
+        parameters not fitted by gradient are those of ``values`` (default: the state's).  ``curve``: a lab
+        curve (``calibrate.targets.LabCurve``) whose stress is compared with the simulated one at the
+        simulated curve's own strains (``prob.metric_strain``: the gauge's, traced)."""
         t = self.targets
         names = self.fitted_names()
         fixed = {k: v for k, v in (self.values if values is None else values).items() if k not in names}
         young = self.soft_young  # the soft E of the target's kind (tangent or secant)
-        lab_peak = None if grid_stress is None else float(np.nanmax(grid_stress))
-        mask = None if grid_stress is None else jnp.asarray(np.isfinite(grid_stress))
-        lab = None if grid_stress is None else jnp.asarray(np.nan_to_num(grid_stress))
-        strain = jnp.asarray(prob.strain_grid())
+        lab = None if curve is None else (jnp.asarray(curve.axial_strain), jnp.asarray(curve.axial_stress_mpa))
+        lab_peak = None if curve is None else float(np.nanmax(curve.axial_stress_mpa))
 
         def loss(u, temperature, bias=(1.0, 1.0)):
             vals = {k: to_physical(k, u[i]) for i, k in enumerate(names)}
@@ -780,17 +800,22 @@ class Fitter:
                     vals[k] = fixed[k]
             out = prob.curve(vals)
             stress = out["axial_stress_MPa"]
+            strain = prob.metric_strain(out)
             m = soft_metrics(strain, stress, out["lateral_strain"])
+            if lab is not None:  # the lab stress at the simulated strains, where the lab curve has them
+                mask = (strain >= lab[0][0]) & (strain <= lab[0][-1])
+                # clipped into the lab range, so that no NaN reaches the gradient of the points outside it
+                lab_at = jnp.where(mask, jnp.interp(jnp.clip(strain, lab[0][0], lab[0][-1]), *lab), 0.0)
             # the best modulus factor for these thresholds (similarity: stress scales with E_b)
             if lab is not None and fit_e:
-                lam = jnp.sum(mask * stress * lab) / jnp.maximum(jnp.sum(mask * stress**2), 1e-30)
+                lam = jnp.sum(mask * stress * lab_at) / jnp.maximum(jnp.sum(mask * stress**2), 1e-30)
             elif t.young_gpa and fit_e:
                 lam = t.young_gpa * 1e3 / (bias[0] * m[young])
             else:
                 lam = 1.0
             terms = {}
             if lab is not None:
-                terms["curve"] = jnp.sum(mask * (lam * stress - lab) ** 2) / jnp.sum(mask) / lab_peak**2
+                terms["curve"] = jnp.sum(mask * (lam * stress - lab_at) ** 2) / jnp.maximum(jnp.sum(mask), 1) / lab_peak**2
             if t.ucs_mpa:
                 terms["ucs_mpa"] = _weight(t, "ucs_mpa") * (lam * bias[1] * m["ucs"] / t.ucs_mpa - 1.0) ** 2
             if t.peak_strain:
@@ -867,13 +892,9 @@ class Fitter:
         # the strain grid and the step count are the same and nothing but the iteration moves
         problem_values = state.problem_values or dict(state.values)
         state = state._replace(problem_values=problem_values)
-        prob = self._problem(problem_values, opts.breakage, speed_factor=state.speed_factor)
-        grid_stress = None
-        if self.curve is not None:
-            grid = prob.strain_grid()
-            c = self.curve
-            grid_stress = np.interp(grid, c.axial_strain, c.axial_stress_mpa, right=np.nan)
-        loss = self.loss_fn(prob, grid_stress, values=state.values)
+        prob = self._problem(problem_values, opts.breakage, strain_end=self._platen_end(state),
+                             speed_factor=state.speed_factor)
+        loss = self.loss_fn(prob, self.curve, values=state.values)
         value_and_grad = jax.jit(jax.value_and_grad(loss, has_aux=True))
         optimiser = self._optimiser()
         dtype = prob.setup.params.dt.dtype
@@ -891,8 +912,8 @@ class Fitter:
         if state.bias is None:
             bias = [1.0, 1.0]
             h = state.scale_history[-1] if state.scale_history else None
-            if h is not None and grid_stress is None and h[self.young_key] > 0 and h["ucs_mpa"] > 0:
-                raw = soft_metrics(jnp.asarray(prob.strain_grid()), out["axial_stress_MPa"], out["lateral_strain"])
+            if h is not None and self.curve is None and h[self.young_key] > 0 and h["ucs_mpa"] > 0:
+                raw = soft_metrics(prob.metric_strain(out), out["axial_stress_MPa"], out["lateral_strain"])
                 bias = [float(h[self.young_key] * 1e3 / raw[self.soft_young]), float(h["ucs_mpa"] / raw["ucs"])]
                 self.log(f"soft-metric corrections from the hard run: E x{bias[0]:.4f}, UCS x{bias[1]:.4f}")
             state = state._replace(bias=bias)
@@ -1264,11 +1285,15 @@ class Fitter:
         best = best_check(checks)
         seeds = final.summary.get("seeds", [])
         what = f"mean of {len(seeds)} seeds" if len(seeds) > 1 else "one seed"
-        line, = ax[0].plot(c["axial_strain"] * 100, c["axial_stress_MPa"],
-                           label=f"simulated, {what}: best check ({best['source']})")
+        gauge = self.base_config["loading"]["strain_measure"] == "gauge" and "gauge_axial_strain" in c
+        x = np.asarray(c["gauge_axial_strain" if gauge else "axial_strain"]) * 100
+        sig = np.asarray(c["axial_stress_MPa"])
+        pre = slice(0, int(np.argmax(sig)) + 1 if len(sig) else 0)  # after the peak the gauge unloads: drawn thin
+        line, = ax[0].plot(x[pre], sig[pre], label=f"simulated, {what}: best check ({best['source']})")
+        ax[0].plot(x[pre.stop - 1:], sig[pre.stop - 1:], lw=0.6, alpha=0.6, color=line.get_color())
         if "axial_stress_sd_MPa" in c:
-            sd = np.asarray(c["axial_stress_sd_MPa"])
-            ax[0].fill_between(c["axial_strain"] * 100, c["axial_stress_MPa"] - sd, c["axial_stress_MPa"] + sd,
+            sd = np.asarray(c["axial_stress_sd_MPa"])[pre]
+            ax[0].fill_between(x[pre], sig[pre] - sd, sig[pre] + sd,
                                color=line.get_color(), alpha=0.25, lw=0, label="± 1 standard deviation over the seeds")
         if self.curve is not None:
             ax[0].plot(self.curve.axial_strain * 100, self.curve.axial_stress_mpa, "k--", label="lab curve")
@@ -1278,7 +1303,7 @@ class Fitter:
         if t.young_gpa:
             e = np.linspace(0, self.peak_target, 10)
             ax[0].plot(e * 100, t.young_gpa * 1e3 * e, ":", color="C2", label=f"target E {t.young_gpa:g} GPa ({t.young_kind})")
-        ax[0].set_xlabel("axial strain (%)")
+        ax[0].set_xlabel("gauge axial strain, central half (%)" if gauge else "axial strain, platen travel (%)")
         ax[0].set_ylabel("axial stress (MPa)")
         ax[0].legend(fontsize=8)
         # every hard check: each judged target's error in units of its tolerance (the band is +-1)

@@ -73,6 +73,13 @@ class UCSProblem:
         steps = (np.arange(self.n_points) + 0.5) * self.curve_every + 0.5
         return steps * self.setup.strain_per_step
 
+    def metric_strain(self, out: dict):
+        """The axial strain the metrics are taken on (``[loading] strain_measure``) of a record ``out`` (``curve``):
+        its traced gauge strain, or the platen's (``strain_grid``)."""
+        if self.setup.config["loading"]["strain_measure"] == "gauge":
+            return out["gauge_axial_strain"]
+        return jnp.asarray(self.strain_grid())
+
     def params_from(self, values: dict):
         """Parameters for physical ``values`` {name: scalar (traced)}: ``bpmjax.scenes.ucs.candidate_params``."""
         return candidate_params(self.setup, values)

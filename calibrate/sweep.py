@@ -91,7 +91,7 @@ METRICS = {
 }
 #: metrics with a gradient (the differentiable definitions of ``calibrate.fit.soft_metrics``)
 GRADIENT_METRICS = {"ucs_mpa": "MPa", "young_gpa": "GPa", "poisson": "1", "peak_strain": "1"}
-CURVES = ("axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams")
+CURVES = ("axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams", "gauge_axial_strain")
 ERR_NONFINITE_CURVE = int(Error.NAN)  # a NaN in a member's curve is reported with the NaN bit
 
 
@@ -282,7 +282,9 @@ class Sweeper:
 
         def run(v):
             out = prob.curve(v)
-            m = soft_metrics(out["axial_strain"], out["axial_stress_MPa"], out["lateral_strain"])
+            strain = out["axial_strain"] if prob.setup.config["loading"]["strain_measure"] == "platen" else \
+                out["gauge_axial_strain"]  # the strain the metrics are taken on, as the UCS scene's summary
+            m = soft_metrics(strain, out["axial_stress_MPa"], out["lateral_strain"])
             # soft_metrics names the tangent modulus "young"
             soft = labelled({"ucs": m["ucs"], "young_tangent": m["young"], "poisson": m["poisson"],
                              "peak_strain": m["peak_strain"]})

@@ -96,11 +96,12 @@ def test_raising_the_strain_threshold_raises_strength(specimen, base):
 
 @pytest.mark.slow  # 232 s on 2 cores (two 6000-step relaxations): benchmarks/validation.py runs it
 def test_elastic_modulus_equals_a_static_solve(specimen):
-    """No breakage: E from the loading curve equals the slope between two damped relaxations."""
+    """No breakage: E from the loading curve equals the slope between two damped relaxations, on the gauge
+    (the summary's E) and on the platen travel (its platen_strain_metrics)."""
     import jax.numpy as jnp
 
     from bpmjax.core import engine
-    from bpmjax.scenes.ucs import platen_stresses
+    from bpmjax.scenes.ucs import gauge_strain, platen_stresses
 
     over = merge(FAST, {"beams": {"breakage": "off"}, "loading": {"strain_limit": 0.003}, "platens": {"speed": 0.1}})
     cfg = load_config(overrides=over)
@@ -109,8 +110,7 @@ def test_elastic_modulus_equals_a_static_solve(specimen):
     e_dyn = res.summary["young_gpa"]
     # static: load to strain e, stop the platen, damp to rest, read the force
     dt = float(setup.params.dt)
-    stresses = []
-    strains = []
+    stresses, strains, gauges = [], [], []
     still = setup.params.walls._replace(velocity=setup.params.walls.velocity * 0)
     relax = setup.params._replace(walls=still, damping_viscous=jnp.asarray(4e5, setup.model.spec.dtype))
     s = setup.state
@@ -124,15 +124,18 @@ def test_elastic_modulus_equals_a_static_solve(specimen):
         assert abs(top.mean() - bot.mean()) < 0.01 * top.mean()  # at rest: both platens agree
         stresses.append(0.5 * (top.mean() + bot.mean()))
         strains.append(done * setup.speed * dt / setup.height)
-    e_static = (stresses[1] - stresses[0]) / (strains[1] - strains[0]) / 1e9
+        gauges.append(gauge_strain(setup, np.asarray(r.position, np.float64)))
+    e_static = (stresses[1] - stresses[0]) / (gauges[1] - gauges[0]) / 1e9
     assert e_dyn == pytest.approx(e_static, rel=0.02)
+    e_platen = (stresses[1] - stresses[0]) / (strains[1] - strains[0]) / 1e9
+    assert res.summary["platen_strain_metrics"]["young_gpa"] == pytest.approx(e_platen, rel=0.02)
 
 
-def _independent_metrics(path):
+def _independent_metrics(path, strain="gauge_axial_strain"):
     with open(path) as fh:
         rows = list(csv.DictReader(fh))
     col = {k: np.array([float(r[k]) for r in rows]) for k in rows[0]}
-    eps, sig = col["axial_strain"], col["axial_stress_MPa"]
+    eps, sig = col[strain], col["axial_stress_MPa"]
     k = sig.argmax()
     ucs = sig[k]
     pre_e, pre_s = eps[: k + 1], sig[: k + 1]
@@ -160,7 +163,8 @@ def test_cli_outputs_and_summary_recomputed_from_curve(tmp_path, specimen):
         assert (out / name).exists(), name
     with open(out / "curve.csv") as fh:
         header = fh.readline().strip().split(",")
-    assert header == ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams"]
+    assert header == ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams",
+                      "gauge_axial_strain"]
     summary = json.loads((out / "summary.json").read_text())
     for key in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain", "n_particles", "n_beams",
                 "broken_fraction", "steps", "wall_seconds", "quasi_static_error", "parameters"):
@@ -174,6 +178,28 @@ def test_cli_outputs_and_summary_recomputed_from_curve(tmp_path, specimen):
         assert summary["young_secant_gpa"] == pytest.approx(0.5 * ind["ucs_mpa"] / ind["e50"] / 1e3, rel=1e-4)
     assert summary["broken_fraction"] == pytest.approx(col["broken_beams"][-1] / summary["n_beams"], rel=1e-6)
     assert summary["n_particles"] == specimen.n_spheres
+    # the platen measure's figures, from the platen travel column
+    _, ind = _independent_metrics(out / "curve.csv", "axial_strain")
+    platen = summary["platen_strain_metrics"]
+    assert platen["peak_strain"] == pytest.approx(ind["peak_strain"], rel=1e-6)
+    assert platen["young_gpa"] == pytest.approx(ind["young_gpa"], rel=1e-4)
+    assert platen["poisson"] == pytest.approx(ind["poisson"], rel=1e-4, abs=1e-6)
+
+
+def test_gauge_and_lateral_strains_of_an_affine_deformation(specimen):
+    """Positions shortened by a factor (1 - e) along the axis about any height and widened by (1 + l) about the
+    axis: the gauge reads e and the lateral strain -l, to round-off (both are affine fits of their bands)."""
+    from bpmjax.scenes.ucs import gauge_strain, lateral_strain
+
+    setup = build_ucs(load_config(overrides=FAST), specimen=specimen)
+    x = np.asarray(specimen.positions, np.float64)  # the plan's (the state holds them in float32)
+    e, lat = 2e-3, 7e-4
+    y = x.copy()
+    y[:, 2] = 0.013 + (x[:, 2] - 0.013) * (1 - e)
+    y[:, :2] = setup.center + (x[:, :2] - setup.center) * (1 + lat)
+    assert gauge_strain(setup, y) == pytest.approx(e, rel=1e-9)
+    assert lateral_strain(setup, y) == pytest.approx(-lat, rel=1e-9)
+    assert gauge_strain(setup, x) == pytest.approx(0.0, abs=1e-15)
 
 
 def test_shipped_default_specimen_is_the_default_packing():

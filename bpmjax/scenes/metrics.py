@@ -79,13 +79,15 @@ def _window(strain, stress, peak_index, ucs):
     return np.array([max(k - 1, 0), k])
 
 
-def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None) -> dict:
+def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None, gauge_strain=None) -> dict:
     """Dict with ucs, peak_strain, peak_index, young_tangent, young_secant, poisson, crack_initiation_stress.
 
     Moduli carry the stress unit of the input (MPa in -> MPa out); NaN where undefined.  All of
-    them are taken on the first loading branch (:func:`first_branch_end`).
+    them are taken on the first loading branch (:func:`first_branch_end`).  ``gauge_strain``: the
+    axial strain the strain metrics (E, nu, peak strain) are taken on when it is not
+    ``axial_strain`` (a simulated test's gauge over the central half); same length.
     """
-    eps = np.asarray(axial_strain, float)
+    eps = np.asarray(axial_strain if gauge_strain is None else gauge_strain, float)
     sig = np.asarray(axial_stress, float)
     if eps.shape != sig.shape or eps.ndim != 1 or len(eps) < 3:
         raise ValueError("axial_strain and axial_stress must be 1-D arrays of the same length (>= 3)")

@@ -9,11 +9,22 @@ every chunk of ``curve_every`` steps one curve point, the means over the chunk o
 
 * axial stress = platen force / initial area A0 = pi D^2 / 4 (top and bottom separately;
   ``axial_stress_MPa`` is their mean), compression positive;
-* axial strain = platen travel / initial height H0;
+* axial strain = platen travel / initial height H0 (``axial_strain``: the loading's control);
+* gauge axial strain = the shortening of the specimen's central half / its initial length
+  (``gauge_axial_strain``), as the strain gauges of a lab test measure it: the mean height of
+  the particles in the band |z - 3 H0/4| < 0.1 H0 minus that of |z - H0/4| < 0.1 H0;
 * lateral strain = minus the least-squares radial strain of the particles in the
   mid-height band |z - H0/2| < 0.1 H0 outside half the radius (``radial_strain``),
   negative when the specimen bulges;
 * broken beams.
+
+Which axial strain the metrics use (``[loading] strain_measure``): ``"gauge"`` (default) or
+``"platen"``.  Young's modulus, Poisson's ratio and the peak strain are taken on it.  The gauge
+is the default because the platen travel also holds the end layers, where the cut packing is
+looser and has fewer beams: on the calibration specimen (412 spheres, 7 across) the central half
+shortens 0.45 times as much as the platens travel, so the platen's E and nu are about half the
+material's (docs/ucs.md has the figures); strain gauges in the lab (ISRM suggested method) sit
+on the specimen's central part for the same reason.
 
 The command's run (:func:`run_ucs`, host loop, NumPy) and the traced record of the
 differentiable problem and the sweep (:func:`record`, ``jax.numpy``) call the same
@@ -66,6 +77,15 @@ from bpmjax.scenes.metrics import CI_FRACTION, labelled, ucs_metrics
 from bpmjax.scenes.plan import Plan, build
 
 QS_WARN = 0.05
+#: the gauge's bands: centred at these fractions of H0, half-width GAUGE_BAND x H0 (the central half)
+GAUGE = (0.25, 0.75)
+GAUGE_BAND = 0.1
+STRAIN_MEASURES = ("gauge", "platen")
+STRAIN_MEASURE_TEXT = {
+    "gauge": "E, Poisson's ratio and peak strain on the gauge axial strain (gauge_axial_strain: the central half's "
+             "shortening, as strain gauges)",
+    "platen": "E, Poisson's ratio and peak strain on the platen travel / H0 (axial_strain)",
+}
 DEFAULT_SPECIMEN = os.path.join(os.path.dirname(os.path.dirname(__file__)), "data", "ucs_default.h5")
 
 UCS_SCHEMA = {
@@ -100,6 +120,7 @@ UCS_SCHEMA = {
         "strain_limit": ("open_fraction", 0.02),
         "stop_fraction": ("open_fraction", 0.5),
         "max_steps": ("count", 200000),
+        "strain_measure": ("str", "gauge"),
     },
     "simulation": {
         "dt": ("dt", "auto"),
@@ -162,6 +183,9 @@ def load_config(path: str | None = None, text: str | None = None, overrides: dic
         raise SceneError(f"{path}: [loading] max_steps: {sections['loading']['max_steps']} steps is more than one run "
                          f"records (every step's energies and platen forces are kept in memory, at most {limit} steps); "
                          f"give fewer steps")
+    if sections["loading"]["strain_measure"] not in STRAIN_MEASURES:
+        raise SceneError(f'{path}: [loading] strain_measure: expected "gauge" (the central half, as strain gauges) or '
+                         f'"platen" (the platen travel), got {sections["loading"]["strain_measure"]!r}')
     bm = sections["beams"]
     if bm["breakage"] not in BREAKAGE_MODES:
         raise SceneError(f"{path}: [beams] breakage: expected one of {', '.join(BREAKAGE_MODES)}, got {bm['breakage']!r}")
@@ -229,6 +253,9 @@ class UCSSetup:
     lateral_index: np.ndarray  # particles of the mid-height surface band
     lateral_r0: np.ndarray  # their initial radial distances, m
     center: np.ndarray  # (2,) axis position (x, y), m
+    gauge_low: np.ndarray  # particles of the gauge's lower band (around H0/4)
+    gauge_high: np.ndarray  # particles of the gauge's upper band (around 3 H0/4)
+    gauge_length: float  # initial distance of the two bands' mean heights, m
     critical_time_step: dict
     config: UCSConfig
     n_beams: int
@@ -281,6 +308,11 @@ def ucs_plan(cfg: UCSConfig, specimen):
     lateral_index = np.nonzero(band & (rho > 0.25 * diameter))[0]
     if len(lateral_index) == 0:
         raise SceneError(f"{cfg.path}: the specimen has no particle on its mid-height surface to measure lateral strain")
+    gauge = [np.nonzero(np.abs(x[:, 2] - (z_bot + f * height)) < GAUGE_BAND * height)[0] for f in GAUGE]
+    if min(len(g) for g in gauge) == 0:
+        raise SceneError(f"{cfg.path}: the specimen has no particle at a quarter of its height to measure the gauge "
+                         f"axial strain")
+    gauge_length = float(np.mean(x[gauge[1], 2]) - np.mean(x[gauge[0], 2]))
     platen = dict(youngs_modulus=pl["youngs_modulus"], poisson=pl["poisson"], friction=pl["friction"])
     walls = [
         dict(point=[0.0, 0.0, z_bot], normal=[0.0, 0.0, 1.0], velocity=[0.0, 0.0, 0.0], **platen),
@@ -294,7 +326,8 @@ def ucs_plan(cfg: UCSConfig, specimen):
         n_materials=1 + int(np.max(layer)) if len(r) else 1, source=cfg.path,
     )
     geometry = dict(height=height, diameter=diameter, area=np.pi * diameter**2 / 4.0, speed=pl["speed"],
-                    lateral_index=lateral_index, lateral_r0=rho[lateral_index], center=center)
+                    lateral_index=lateral_index, lateral_r0=rho[lateral_index], center=center,
+                    gauge_low=gauge[0], gauge_high=gauge[1], gauge_length=gauge_length)
     return plan, geometry
 
 
@@ -446,6 +479,7 @@ class CurvePoint(NamedTuple):
     stress_bottom: Any  # Pa, reaction on the fixed platen / A0
     lateral: Any  # lateral strain at the chunk's end (negative when the specimen bulges)
     broken: Any  # broken beams at the chunk's end
+    gauge: Any  # gauge axial strain at the chunk's end (the central half's shortening / its length)
 
 
 def curve_point(setup: UCSSetup, params, meas, state, xp=np) -> CurvePoint:
@@ -468,17 +502,24 @@ def curve_point(setup: UCSSetup, params, meas, state, xp=np) -> CurvePoint:
     center = xp.asarray(setup.center, dtype)
     r0 = xp.asarray(setup.lateral_r0, dtype)
     lateral = -radial_strain(band[:, :2], center, r0, xp)
-    return CurvePoint(strain, top, bottom, lateral, f(meas.broken)[-1])
+    return CurvePoint(strain, top, bottom, lateral, f(meas.broken)[-1], gauge_strain(setup, f(state.position), xp))
 
 
-CURVE_COLUMNS = ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams"]
+CURVE_COLUMNS = ["axial_strain", "axial_stress_MPa", "lateral_strain", "stress_top_MPa", "stress_bottom_MPa", "broken_beams",
+                 "gauge_axial_strain"]
 
 
 def curve_columns(points: CurvePoint) -> dict:
     """The curve's columns (CURVE_COLUMNS: stresses in MPa) from curve points (numpy or jax arrays)."""
     top, bottom = points.stress_top / 1e6, points.stress_bottom / 1e6
     return {"axial_strain": points.strain, "axial_stress_MPa": 0.5 * (top + bottom), "lateral_strain": points.lateral,
-            "stress_top_MPa": top, "stress_bottom_MPa": bottom, "broken_beams": points.broken}
+            "stress_top_MPa": top, "stress_bottom_MPa": bottom, "broken_beams": points.broken,
+            "gauge_axial_strain": points.gauge}
+
+
+def metric_strain(config: UCSConfig, curve: dict):
+    """The axial strain column the metrics are taken on (``[loading] strain_measure``) of ``curve``."""
+    return curve["gauge_axial_strain" if config["loading"]["strain_measure"] == "gauge" else "axial_strain"]
 
 
 def record(setup: UCSSetup, params, n_points: int, curve_every: int | None = None):
@@ -501,6 +542,12 @@ def record(setup: UCSSetup, params, n_points: int, curve_every: int | None = Non
 
     final, points = jax.lax.scan(chunk, state0, None, length=n_points)
     return points, final
+
+
+def gauge_strain(setup: UCSSetup, position, xp=np):
+    """Gauge axial strain (compression positive): 1 - the distance of the gauge bands' mean heights / its initial."""
+    z = position[:, 2]
+    return 1.0 - (xp.mean(z[setup.gauge_high]) - xp.mean(z[setup.gauge_low])) / setup.gauge_length
 
 
 def lateral_strain(setup: UCSSetup, position) -> float:
@@ -526,7 +573,8 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
     a failed specimen that stiffens again on its debris does not move the UCS.
     """
 
-    m = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"])
+    m = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"],
+                    gauge_strain=metric_strain(setup.config, curve))
     k = m["peak_index"]
     top, bot = curve["stress_top_MPa"][: k + 1], curve["stress_bottom_MPa"][: k + 1]
     mean = 0.5 * (top + bot)
@@ -538,6 +586,9 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
     sel = (mean > 0.1 * m["ucs"]) & (mean < 0.9 * m["ucs"]) & quiet
     qs = float(np.max(np.abs(top - bot)[sel] / mean[sel])) if np.any(sel) else float("nan")
     cfg = setup.config
+    other_strain = curve["axial_strain" if cfg["loading"]["strain_measure"] == "gauge" else "gauge_axial_strain"]
+    other = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"],
+                        gauge_strain=other_strain)
     return {
         **labelled(m),
         "n_particles": setup.model.spec.n_particles,
@@ -548,6 +599,10 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
         "wall_seconds": wall_seconds,
         "quasi_static_error": qs,
         "specimen": {"height_m": setup.height, "diameter_m": setup.diameter, "area_m2": setup.area},
+        "strain_measure": STRAIN_MEASURE_TEXT[cfg["loading"]["strain_measure"]],
+        # the other measure's figures, to see the end layers' share of the platen travel
+        "platen_strain_metrics" if cfg["loading"]["strain_measure"] == "gauge" else "gauge_strain_metrics": {
+            k: v for k, v in labelled(other).items() if k in ("young_gpa", "young_secant_gpa", "poisson", "peak_strain")},
         "parameters": {s: {k: v for k, v in vals.items()} for s, vals in cfg.sections.items()},
         "units": "stress MPa, moduli GPa, strains as fractions (compression positive, lateral negative when bulging)",
     }
@@ -765,13 +820,18 @@ def plot_curve(result: UCSResult, path: str):
     Strains in %; curve.csv and summary.json give them as fractions."""
 
     c, s = result.curve, result.summary
-    eps, lat, sig = c["axial_strain"] * 100, c["lateral_strain"] * 100, c["axial_stress_MPa"]
+    gauge = result.setup.config["loading"]["strain_measure"] == "gauge"
+    eps, lat, sig = metric_strain(result.setup.config, c) * 100, c["lateral_strain"] * 100, c["axial_stress_MPa"]
     vol = eps + 2.0 * lat  # volumetric strain, compaction positive (small strains)
     k = int(np.argmax(sig)) if len(sig) else 0
     pre, post = slice(0, k + 1), slice(k, None)  # after the peak the specimen fragments: drawn thin
     fig, ax = subplots(1, 3, figsize=(15, 4.6))
     a = ax[0]
-    a.plot(eps, sig, color="C0", label="axial strain (mean of the platens' stresses)")
+    a.plot(eps, sig, color="C0", label=("gauge axial strain (central half)" if gauge else "axial strain (platen travel)")
+           + " (mean of the platens' stresses)")
+    if gauge:
+        a.plot(c["axial_strain"] * 100, sig, color="C0", lw=0.6, ls="--", alpha=0.7,
+               label="platen travel / H0 (with the end layers)")
     a.plot(eps, c["stress_top_MPa"], lw=0.5, alpha=0.6, color="C4", label="top / bottom platen")
     a.plot(eps, c["stress_bottom_MPa"], lw=0.5, alpha=0.6, color="C4")
     a.plot(lat[pre], sig[pre], color="C3", label="lateral strain (negative: bulging)")
@@ -802,14 +862,16 @@ def plot_curve(result: UCSResult, path: str):
         e = np.linspace(0, s["peak_strain"], 20) * 100
         a.plot(e, s["poisson"] * e, ":", color="gray", label=f"Poisson's ratio {s['poisson']:.3f} (slope)")
     a.axvline(s["peak_strain"] * 100, color="k", lw=0.5, ls="--", label="peak stress")
-    a.set_xlabel("axial strain (%)")
+    a.set_xlabel("gauge axial strain (%)" if gauge else "axial strain (%)")
     a.set_ylabel("strain (%)")
     a.legend(fontsize=7)
     a.set_title("lateral and volumetric strain", fontsize=9)
-    a = ax[2]
-    a.plot(eps, c["broken_beams"], color="C1")
-    a.axvline(s["peak_strain"] * 100, color="k", lw=0.5, ls="--", label="peak stress")
-    a.set_xlabel("axial strain (%)")
+    a = ax[2]  # against the platen travel: it only grows, where the gauge unloads at every stress drop
+    platen = c["axial_strain"] * 100
+    a.plot(platen, c["broken_beams"], color="C1")
+    if len(sig):
+        a.axvline(platen[k], color="k", lw=0.5, ls="--", label="peak stress")
+    a.set_xlabel("platen travel / H0 (%)")
     a.set_ylabel(f"broken beams (of {s['n_beams']})")
     a.legend(fontsize=7)
     a.set_title("damage", fontsize=9)
