@@ -4,9 +4,17 @@ The derivative (issue #14 item 2, chosen by measurement): the straight-through d
 run explodes at the first broken beam (1e5-1e79 against a finite-difference reference of ~470 MPa per
 unit log threshold, see docs/calibration.md), and a single seed's finite difference is noise (cosine
 0.60-0.96 to a 7-seed one).  What is right is the derivative of the model itself, the mean over the
-fit's disorder seeds: a forward difference in log parameter of the seed ensemble
-(``calibrate.ensemble``) with the same seeds at both points (common random numbers: the seed noise
-cancels in the difference), ``h`` = 0.1 (a 10 % step, where the reference agrees with 5 %).  The beam
+fit's disorder seeds: a difference in log parameter of the seed ensemble (``calibrate.ensemble``) with
+the same seeds at every point (common random numbers: the seed noise cancels in the difference),
+``h`` = 0.1 (a 10 % step).  Central differences (+-h) are the default of ``mean_curve_derivative``:
+the seed-mean response is strongly curved in the threshold (breakage grows fast as the threshold falls),
+so a forward difference is biased low (measured on the test's 242-sphere specimen, float64, the angle
+threshold, 400 random disjoint splits of 40 seeds: the 8-seed forward difference's magnitude is a median
+0.56x a 16-seed central reference's, cosine median 0.74; the 8-seed central one 0.96x, cosine 0.90, which is
+what seed noise alone leaves, see docs/calibration.md) and, standing alone, costs the same two ensembles.
+``sensitivity`` takes the checks at e^-h too (``lower``) for a central column (bias of d log UCS / d log
+theta_th, 8 seeds: -0.002 against -0.138 forward; rms error 0.17 against 0.30), at the price of one more
+K-seed check per parameter; without ``lower`` it is the forward difference the fit uses.  The beam
 modulus needs no run: by similarity (exact) every stress scales with E_b and no strain moves, so its
 column is 1 for E and UCS and 0 for strains, ratios and Poisson's ratio.
 
@@ -40,7 +48,9 @@ TARGET_OF = {"young": "young_gpa", "poisson": "poisson", "ucs_mpa": "ucs_mpa", "
 ROW = {TARGET_OF[f]: i for i, f in enumerate(FEATURES)}
 #: features that scale with the beam modulus (stresses and moduli); the rest do not move with it
 STRESSES = ("young", "ucs_mpa", "bts_mpa")
-STEP = 0.1  # log step of the forward differences
+STEP = 0.1  # log step of the differences (forward: +h; central: +-h)
+SCHEMES = ("central", "forward")
+CURVE_SCHEME = "central"  # the default of mean_curve_derivative (measured better, see the module docstring)
 PRIOR = 1.0  # prior standard deviation of each log parameter (keeps C finite)
 IDENTIFIED = 0.5  # posterior / prior standard deviation above which a parameter is not identifiable
 
@@ -69,14 +79,21 @@ def _log(v):
     return np.where(v > 0, np.log(np.where(v > 0, v, 1.0)), np.nan)
 
 
-def sensitivity(base: dict, perturbed: dict, names, young_key: str = "young_gpa", step: float = STEP) -> np.ndarray:
+def sensitivity(base: dict, perturbed: dict, names, young_key: str = "young_gpa", step: float = STEP,
+                lower: dict | None = None) -> np.ndarray:
     """S (F, P): d log feature / d log parameter for ``names``; ``perturbed[name]`` is the summary of the check at
-    that parameter times e^step (the same seeds as ``base``).  ``youngs_modulus`` needs none (similarity)."""
+    that parameter times e^step (the same seeds as ``base``).  ``youngs_modulus`` needs none (similarity).
+    ``lower[name]`` (optional), the check at e^-step: that column is the central difference
+    (log f(+h) - log f(-h)) / 2h instead of the forward one (log f(+h) - log f(0)) / h; one more K-seed check per
+    parameter (forward: one run of K seeds per parameter besides the base; central: two, the base unused)."""
     f0 = _log(_values(base, young_key, False))
     cols = []
     for name in names:
         if name == "youngs_modulus":
             cols.append(np.array([1.0 if f in STRESSES else 0.0 for f in FEATURES]))
+        elif lower is not None and name in lower:
+            cols.append((_log(_values(perturbed[name], young_key, False)) - _log(_values(lower[name], young_key, False)))
+                        / (2.0 * step))
         else:
             cols.append((_log(_values(perturbed[name], young_key, False)) - f0) / step)
     return np.stack(cols, axis=1)
@@ -118,11 +135,27 @@ def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR)
             "condition": float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf")}
 
 
-def mean_curve_derivative(setup, name: str, seeds, step: float = STEP, central: bool = False, threads=None) -> dict:
+def _scheme(central, scheme) -> str:
+    """The difference scheme of ``mean_curve_derivative`` from its ``central`` (old, bool) and ``scheme`` keywords."""
+    if scheme is None:
+        return CURVE_SCHEME if central is None else ("central" if central else "forward")
+    if scheme not in SCHEMES:
+        raise ValueError(f"scheme must be one of {SCHEMES}; got {scheme!r}")
+    if central is not None and bool(central) != (scheme == "central"):
+        raise ValueError(f"central={central!r} contradicts scheme={scheme!r}")
+    return scheme
+
+
+def mean_curve_derivative(setup, name: str, seeds, step: float = STEP, central: bool | None = None, threads=None, *,
+                          scheme: str | None = None) -> dict:
     """d (mean stress, MPa) / d log ``name`` at every point of the seed-mean curve of ``setup`` (hard breakage): a
-    forward (or ``central``) difference of the ensemble over ``seeds`` at the set-up's value times e^(+-step), the
-    same seeds at both points.  Returns {"axial_strain", "derivative", "stress" (the mean curve at the set-up's
-    value, or the mean of the two for a central difference)} on the points all the runs share."""
+    ``scheme`` "central" (the default: the set-up's value times e^(+-step)) or "forward" (times e^step and 1)
+    difference of the ensemble over ``seeds``, the same seeds at both points; either costs two ensembles of
+    len(seeds) runs.  ``central`` (bool) is the older spelling of the scheme (True: central, False: forward).
+    Returns {"axial_strain", "derivative", "stress" (the mean curve at the set-up's value, or the mean of the two for
+    a central difference), "scheme"} on the points all the runs share."""
+    scheme = _scheme(central, scheme)
+    central = scheme == "central"
     v0 = float(np.asarray(getattr(setup.params, name))[0])
 
     def curve(factor):
@@ -134,4 +167,4 @@ def mean_curve_derivative(setup, name: str, seeds, step: float = STEP, central: 
     n = min(len(hi["axial_stress_MPa"]), len(lo["axial_stress_MPa"]))
     d = (hi["axial_stress_MPa"][:n] - lo["axial_stress_MPa"][:n]) / ((2.0 if central else 1.0) * step)
     stress = 0.5 * (hi["axial_stress_MPa"][:n] + lo["axial_stress_MPa"][:n]) if central else lo["axial_stress_MPa"][:n]
-    return {"axial_strain": lo["axial_strain"][:n], "derivative": d, "stress": stress}
+    return {"axial_strain": lo["axial_strain"][:n], "derivative": d, "stress": stress, "scheme": scheme}

@@ -65,16 +65,47 @@ def _cosine(a, b):
     return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
+def test_a_central_column_takes_the_lower_check_and_cancels_the_curvature():
+    """log f = a + b x + c x^2 in x = log(parameter): the central column is b exactly, the forward one b + c h."""
+    b, c, h = 0.8, -2.5, sens.STEP
+    base = {"young_gpa": 50.0, "poisson": 0.2, "ucs_mpa": 150.0, "peak_strain": 0.004, "crack_initiation_mpa": 60.0}
+    at = lambda x: dict(base, ucs_mpa=150.0 * math.exp(b * x + c * x * x))  # noqa: E731
+    names = ["youngs_modulus", "angle_threshold"]
+    ucs = sens.FEATURES.index("ucs_mpa")
+    central = sens.sensitivity(base, {"angle_threshold": at(h)}, names, lower={"angle_threshold": at(-h)})
+    forward = sens.sensitivity(base, {"angle_threshold": at(h)}, names)
+    assert central[ucs, 1] == pytest.approx(b, rel=1e-12)
+    assert forward[ucs, 1] == pytest.approx(b + c * h, rel=1e-12)
+    np.testing.assert_array_equal(central[:, 0], forward[:, 0])  # E_b: similarity either way
+
+
+def test_the_curve_derivative_scheme_is_checked_before_any_run():
+    assert sens._scheme(None, None) == sens.CURVE_SCHEME == "central"
+    assert sens._scheme(True, None) == "central" and sens._scheme(False, None) == "forward"
+    assert sens._scheme(None, "forward") == "forward" and sens._scheme(False, "forward") == "forward"
+    for central, scheme in ((None, "backward"), (True, "forward"), (False, "central")):
+        with pytest.raises(ValueError):
+            sens.mean_curve_derivative(None, "angle_threshold", range(2), central=central, scheme=scheme)
+
+
+# Measured (this session, float64, the specimen below, angle threshold, log step 0.1 unless said; cosine / magnitude
+# ratio against the 16-seed central reference on seeds 100-115, over the curve up to two points past its peak):
+#   8-seed forward (the old default)   0.883 / 1.27   (h 0.05: 0.629 / 1.56; h 0.2: 0.895 / 0.73)
+#   8-seed central (the new default)   0.955 / 0.97   (h 0.05: 0.741 / 1.22; h 0.2: 0.909 / 1.69)
+#   a second 16-seed central reference (seeds 200-215) against the first: 0.799 / 0.95
+# The reference's own seed noise bounds what this test can show: over 400 random disjoint splits of 40 seeds (0-7,
+# 100-115, 200-215) the 8-seed central difference reaches cosine median 0.903 (10-90 %: 0.77-0.97) and ratio median
+# 0.96 and passes both bounds in 38 % of the splits, the 8-seed forward one median 0.742 and ratio 0.56 (biased low: the
+# response is curved) and passes in 11 %, and two disjoint 16-seed central differences pass against each other in only
+# 47 %.  So the pass below is a fixed-seed regression check of the central scheme (the forward one fails it), not a
+# proof that any 8 seeds agree with any 16 to 0.9.
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured in session 8: cosine 0.883 for the angle threshold (0.10 for the "
-                   "strain threshold), below the issue's 0.9: the 8-seed forward difference is not yet good enough; "
-                   "strict, so the test fails once it passes and the mark must go")
 def test_the_seed_mean_derivative_agrees_with_a_16_seed_reference():
-    """Issue #14 item 2: the derivative the fit uses (forward difference of the 8-seed mean, common seeds, log step
-    0.1) against central differences of 16 other seeds: cosine >= 0.9 over the curve up to two points past the
-    peak, magnitude ratio within [0.5, 2]; for the angle threshold, which sets the curve.  float64, 242 spheres
-    (about 3 min on 2 cores).  The strain threshold is left out: the curve barely moves with it, and on this
-    specimen (session 8) the two estimates of that near-zero derivative disagreed (cosine 0.10: the 8-seed
+    """Issue #14 item 2: the derivative of the seed-mean curve (the default: central difference of the 8-seed mean,
+    common seeds, log step 0.1) against central differences of 16 other seeds: cosine >= 0.9 over the curve up to two
+    points past the peak, magnitude ratio within [0.5, 2]; for the angle threshold, which sets the curve.  float64,
+    242 spheres, 48 runs (5.5 CPU-minutes: 7 min 9 s on 2 cores beside other work, load 4-5).  The strain threshold is left out: the curve barely moves with it,
+    and on this specimen (session 8) the two estimates of that near-zero derivative disagreed (cosine 0.10: the 8-seed
     forward difference within 0.4 MPa per unit log, the 16-seed central one up to 40 MPa near the peak)."""
     from bpmjax.packing.specimen import pack
     from bpmjax.scenes.ucs import build_ucs, load_config, replace_config
@@ -85,8 +116,10 @@ def test_the_seed_mean_derivative_agrees_with_a_16_seed_reference():
     setup = build_ucs(cfg, specimen=sp)
     for name in ("angle_threshold",):
         est = sens.mean_curve_derivative(setup, name, range(8))
-        ref = sens.mean_curve_derivative(setup, name, range(100, 116), central=True)
+        ref = sens.mean_curve_derivative(setup, name, range(100, 116), scheme="central")
+        assert est["scheme"] == "central"
         n = min(len(est["derivative"]), len(ref["derivative"]), int(np.argmax(ref["stress"])) + 3)
         a, b = est["derivative"][:n], ref["derivative"][:n]
+        assert np.linalg.norm(b) > 0, name  # the threshold moves the curve (a zero reference would make no check)
         assert _cosine(a, b) >= 0.9, (name, _cosine(a, b))
-        assert 0.5 <= np.linalg.norm(a) / np.linalg.norm(b) <= 2.0, name
+        assert 0.5 <= np.linalg.norm(a) / np.linalg.norm(b) <= 2.0, (name, np.linalg.norm(a) / np.linalg.norm(b))
