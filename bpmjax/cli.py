@@ -322,7 +322,35 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--overwrite", action="store_true",
                    help="replace the finished test in --out (a folder with run.h5 or summary.json is refused otherwise)")
     b.set_defaults(func=_cmd_brazilian)
+    # the blast scene's options here, its code imported when it runs
+    bl = sub.add_parser(
+        "blast",
+        help="blast: a borehole pressure pulse in a layered block, fragments and flyrock",
+        description=(
+            "Blast in layered ground: a bonded block of [[layers]] with a blind vertical borehole, the pressure pulse "
+            "P(t) = 4 P_max (exp(-B t/sqrt 2) - exp(-sqrt 2 B t)) ([pulse] p_max Pa, b 1/s) on the particles exposed "
+            "to the charged wall, non-reflecting (or fixed, or free) sides and bottom, a free top, gravity. Writes "
+            "DIR/summary.json, fragments.csv (per output time: mass kg, equivalent diameter mm, centroid m, velocity "
+            "m/s, layer), broken.csv, section.png, broken.png, run.h5 and run.xdmf. With no options: a 0.6 m block "
+            "of about 9,000 spheres to 20 ms (see docs/blast.md for its cost on 2 cores)."
+        ),
+    )
+    bl.add_argument("--config", help="blast config (TOML); every key optional, see docs/blast.md")
+    bl.add_argument("--specimen", help="specimen HDF5 holding the block (its spheres and beams; layers and the "
+                                       "borehole come from the config); default: packed from [specimen]")
+    bl.add_argument("--paper", action="store_true", help="the seed paper's size: a 2.0 m x 2.0 m x 1.8 m block of "
+                                                         "about 400,000 spheres (a GPU or a long run)")
+    bl.add_argument("--out", required=True, help="output directory")
+    bl.add_argument("--quiet", action="store_true", help="no progress bar")
+    bl.add_argument("--overwrite", action="store_true", help="replace the finished run in --out")
+    bl.set_defaults(func=_cmd_blast)
     return parser
+
+
+def _cmd_blast(args) -> int:
+    from bpmjax.scenes.blast import run_command
+
+    return run_command(args)
 
 
 def _cmd_brazilian(args) -> int:

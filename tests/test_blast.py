@@ -1,0 +1,251 @@
+# The blast scene (bpmjax.scenes.blast) and its per-step loads (bpmjax.core.blastload).
+# Two small models, each compiled once for the module: a ring of free spheres about a borehole axis (the pulse's
+# impulse and momentum, closed forms) and a packed two-layer block of a few hundred spheres (shares, zero pressure,
+# energy balance, the outputs).
+import csv
+import dataclasses
+import json
+import math
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from bpmjax.core import blastload, engine
+from bpmjax.core.blastload import BlastParams, BlastSpec
+from bpmjax.core.build import build_model, make_params
+from bpmjax.io.config import SceneError
+from bpmjax.scenes import blast
+
+# a 0.2 m block of two layers, spheres of 14-19 mm: a few hundred spheres
+TINY = dict(
+    overrides={"specimen": {"size": [0.2, 0.2, 0.2], "r_min": 0.014, "r_max": 0.019},
+               "borehole": {"radius": 0.025, "charge_length": 0.07, "stemming": 0.06},
+               "simulation": {"precision": "float64"},
+               "output": {"times": [1.0e-4, 2.0e-4]}},
+    layers=[{"name": "top", "thickness": 0.1, "youngs_modulus": 5e12}, {"name": "bottom", "thickness": 0.1}],
+)
+
+
+# ---------------------------------------------------------------- the pulse, closed forms
+def test_pulse_peaks_at_sqrt2_ln2_over_b_with_value_p_max():
+    # dP/dt = 4 P_max (-B/sqrt2 e^{-Bt/sqrt2} + sqrt2 B e^{-sqrt2 B t}) = 0  <=>  e^{Bt/sqrt2} = 2
+    # <=> t* = sqrt2 ln2 / B; there e^{-Bt*/sqrt2} = 1/2 and e^{-sqrt2 B t*} = (1/2)^2, so P = 4 P_max (1/2 - 1/4)
+    p_max, b = 2.5e8, 1.3e4
+    t_star = math.sqrt(2.0) * math.log(2.0) / b
+    assert blastload.pulse_peak_time(b) == pytest.approx(t_star, rel=1e-15)
+    p = lambda t: float(blastload.pulse_exponential(jnp.asarray(t, jnp.float64), p_max, b))  # noqa: E731
+    assert p(t_star) == pytest.approx(p_max, rel=1e-13)
+    for dt in (1e-3 * t_star, 1e-2 * t_star):
+        assert p(t_star - dt) < p(t_star) and p(t_star + dt) < p(t_star)
+    assert p(0.0) == 0.0 and p(-1e-6) == 0.0
+    # the derivative at t* (autodiff) vanishes, relative to the pulse's scale P_max B
+    dp = jax.grad(lambda t: blastload.pulse_exponential(t, p_max, b))(jnp.asarray(t_star, jnp.float64))
+    assert abs(float(dp)) < 1e-9 * p_max * b
+
+
+def test_pulse_impulse_closed_form_against_quadrature():
+    p_max, b = 1e9, 1e4
+    for t_end in (1e-5, 2e-4, 5e-3):
+        numeric, _ = quad(lambda t: 4 * p_max * (math.exp(-b * t / math.sqrt(2)) - math.exp(-math.sqrt(2) * b * t)),
+                          0.0, t_end, epsabs=0.0, epsrel=1e-12)
+        assert blastload.pulse_impulse(t_end, p_max, b) == pytest.approx(numeric, rel=1e-10)
+    assert blastload.pulse_impulse(1.0, p_max, b) == pytest.approx(2 * math.sqrt(2) * p_max / b, rel=1e-12)
+
+
+# ---------------------------------------------------------------- a ring of free spheres about the axis
+RING_P, RING_B = 1e8, 2e4  # Pa, 1/s
+
+
+@pytest.fixture(scope="module")
+def ring():
+    """12 free spheres (no beams, no contacts) in two rings of 6 about the z axis, each with wall share A_k;
+    heavy, so that they hardly move while the pulse acts (n_i stays radial)."""
+    angles = np.arange(6) * np.pi / 3
+    x = np.concatenate([np.stack([0.05 * np.cos(angles + s), 0.05 * np.sin(angles + s), np.full(6, z)], 1)
+                        for s, z in ((0.0, 0.02), (np.pi / 6, 0.06))])
+    r = np.full(12, 0.01)
+    area = np.concatenate([np.full(6, 1.0e-4), np.full(6, 2.0e-4)])  # m^2, one share per ring
+    model = build_model(x, r, np.zeros((0, 2), int))
+    spec = BlastSpec(pulse="exponential", dashpots=False, flight=True)
+    model = dataclasses.replace(model, spec=dataclasses.replace(model.spec, blast=spec))
+    n = len(x)
+    bp = BlastParams(p_max=jnp.asarray(RING_P), decay=jnp.asarray(RING_B), table_time=jnp.asarray([0.0, 1.0]),
+                     table_pressure=jnp.zeros(2), axis_point=jnp.zeros(3), axis_direction=jnp.asarray([0.0, 0.0, -1.0]),
+                     wall_area=jnp.asarray(area), dashpot_matrix=jnp.zeros((n, 3, 3)), support=jnp.zeros((n, 3)),
+                     flight_low=jnp.full(3, -10.0), flight_high=jnp.full(3, 10.0))
+    dt = 1e-7
+    params = make_params(model.spec, density=1e7, dt=dt)._replace(blast=bp)
+    state = engine.init(model, params, x)
+    steps = 4000  # 0.4 ms: 8 peak times
+    final, meas = engine.advance(model, params, state, steps)
+    return dict(model=model, params=params, x=x, area=area, final=final, meas=meas, t_end=steps * dt)
+
+
+def test_impulse_delivered_equals_the_integral_of_p_a(ring):
+    final, x, area = ring["final"], ring["x"], ring["area"]
+    mass = np.asarray(engine.particle_mass(ring["params"], ring["model"].topology)[0])
+    v = np.asarray(final.velocity)
+    radial = x.copy()
+    radial[:, 2] = 0.0
+    radial /= np.linalg.norm(radial, axis=1, keepdims=True)
+    impulse = blastload.pulse_impulse(float(final.time), RING_P, RING_B)
+    # each sphere's radial momentum is its own A_i int P dt (Verlet's trapezoidal impulse: error O(dt^2))
+    np.testing.assert_allclose(mass * np.sum(v * radial, 1), area * impulse, rtol=1e-5)
+    # the pressure's work book-kept in the state equals the kinetic energy it gave (nothing else acts); the
+    # engine's work quadrature, dt F_{n+1} . (v_{n+1/2} + v_{n+1}) / 2, is first order for a force varying in
+    # time: its relative error is of the order of B dt = 2e-3 (measured 2.3e-4)
+    kinetic = 0.5 * np.sum(mass * np.sum(v**2, 1))
+    b_dt = RING_B * float(ring["params"].dt)
+    assert float(final.blast.pressure_work) == pytest.approx(kinetic, rel=b_dt)
+    assert float(final.external_work) == pytest.approx(float(final.blast.pressure_work), rel=1e-12)
+
+
+def test_symmetric_borehole_gives_zero_net_momentum(ring):
+    final = ring["final"]
+    mass = np.asarray(engine.particle_mass(ring["params"], ring["model"].topology)[0])
+    p = mass[:, None] * np.asarray(final.velocity)
+    scale = np.sum(np.linalg.norm(p, axis=1))
+    assert scale > 0
+    assert np.linalg.norm(p.sum(0)) < 1e-12 * scale
+
+
+# ---------------------------------------------------------------- the packed block
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = blast.load_config(**TINY)
+    return blast.build_blast(cfg)
+
+
+def test_wall_shares_add_up_to_the_charged_wall_area(tiny):
+    cfg = tiny.config
+    bh = cfg["borehole"]
+    assert tiny.charged_area == pytest.approx(2 * math.pi * bh["radius"] * bh["charge_length"], rel=1e-15)
+    assert tiny.wall_area.sum() == pytest.approx(tiny.charged_area, rel=1e-12)
+    # the exposed spheres border the hole's charged part; every other sphere has no share
+    x = np.asarray(tiny.specimen.positions)
+    r = np.asarray(tiny.specimen.radii)
+    exposed = tiny.wall_area > 0
+    rho = np.hypot(x[:, 0] - bh["center"][0], x[:, 1] - bh["center"][1])
+    assert exposed.sum() >= 6
+    gap = rho[exposed] - r[exposed] - bh["radius"]  # from the hole's wall to the sphere's near side
+    assert np.all(gap > -1e-12)
+    # most touch the wall; a ray through a gap of this coarse packing reaches a sphere further out (it is the
+    # wall there), never beyond the candidates' band of 4 largest radii
+    assert np.median(gap) < 2 * r.max() and np.all(gap < 4 * r.max())
+    z0 = blast.hole_bottom(cfg)
+    assert np.all((x[exposed, 2] > z0 - r.max()) & (x[exposed, 2] < z0 + bh["charge_length"] + r.max()))
+    # each face's shares add up to the face's area
+    lx, ly, lz = cfg["specimen"]["size"]
+    areas = {"x-": ly * lz, "x+": ly * lz, "y-": lx * lz, "y+": lx * lz, "z-": lx * ly}
+    for face, shares in tiny.faces.items():
+        assert shares.sum() == pytest.approx(areas[face], rel=1e-12)
+
+
+def test_wall_shares_of_a_hand_made_wall():
+    # four spheres touching a hole of radius 1 at 0, 90, 180, 270 degrees, one behind the first (in its shadow)
+    x = np.array([[1.1, 0, 0.5], [0, 1.1, 0.5], [-1.1, 0, 0.5], [0, -1.1, 0.5], [1.35, 0, 0.5]])
+    r = np.array([0.1, 0.1, 0.1, 0.1, 0.1])
+    shares = blast.wall_shares(x, r, (0.0, 0.0), 1.0, 0.45, 0.55, patch=0.01)
+    assert shares.sum() == pytest.approx(2 * math.pi * 1.0 * 0.1, rel=1e-12)
+    assert shares[4] == 0.0
+    # the symmetric four share equally, to one patch (the angular grid of 629 rays puts 0 degrees off-centre)
+    np.testing.assert_allclose(shares[:4], shares.sum() / 4, rtol=1.0 / 100)
+
+
+def test_zero_pressure_breaks_no_beam(tiny):
+    bp = tiny.params.blast._replace(p_max=jnp.zeros_like(tiny.params.blast.p_max))
+    params = tiny.params._replace(blast=bp)
+    final = tiny.state
+    for _ in range(16):  # the run's call length: the program run_blast uses
+        final, meas = engine.advance(tiny.model, params, final, blast.CALL_STEPS)
+    assert float(meas.broken[-1]) == 0.0
+    assert float(final.blast.pressure_work) == 0.0
+    # gravity and the bottom's support keep the block near rest: speeds below a mm/s
+    assert float(np.abs(np.asarray(final.velocity)).max()) < 1e-3
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tiny, tmp_path_factory):
+    out = tmp_path_factory.mktemp("blast")
+    return blast.run_blast(tiny, out_dir=str(out)), out
+
+
+def test_blast_run_energy_balance_and_outputs(tiny_run, tiny):
+    res, out = tiny_run
+    s = res.summary
+    e = s["energy"]
+    assert e["pressure_work_j"] > 0
+    assert e["absorbed_boundaries_j"] > 0
+    # the closing error holds what is not book-kept: the strain energy broken beams take with them and the
+    # contact damping (restitution 0.5) of the crushed zone; both are losses, so it lies between 0 and the work
+    # put in (measured on this block: 48 % of the pressure's work; on the default block 96 %: docs/blast.md)
+    assert 0.0 < e["closing_error_j"] < e["pressure_work_j"] + e["other_work_j"]
+    for name in blast.OUTPUTS:
+        assert os.path.exists(out / name), name
+    with open(out / "fragments.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == blast.FRAGMENT_COLUMNS
+    times = sorted({float(r["time_ms"]) for r in rows})
+    assert len(times) == 2
+    last = [r for r in rows if float(r["time_ms"]) == times[-1]]
+    assert sum(float(r["mass_kg"]) for r in last) == pytest.approx(float(np.sum(tiny.mass)), rel=1e-5)
+    assert len(last) == s["fragment_count"]
+    loaded = json.loads((out / "summary.json").read_text())
+    assert loaded["particles"] == tiny.model.spec.n_particles
+    assert set(loaded["broken_fraction_per_layer"]) == {"top", "bottom"}
+
+
+# ---------------------------------------------------------------- fragments
+def test_fragments_of_a_hand_made_graph():
+    # 7 particles: 0-1-2 a chain (intact), 3-4 broken, 4-5 intact, 6 alone
+    pairs = np.array([[0, 1], [1, 2], [3, 4], [4, 5]])
+    intact = np.array([True, True, False, True])
+    count, labels = blast.fragment_labels(7, pairs, intact)
+    assert count == 4
+    assert labels[0] == labels[1] == labels[2] == 0  # the largest first
+    assert labels[4] == labels[5] == 1
+    assert labels[3] == 2 and labels[6] == 3  # singles, by their index
+    count, labels = blast.fragment_labels(7, pairs, np.ones(4, bool))
+    assert count == 3 and labels[3] == labels[4] == labels[5] == 1
+
+
+def test_passing_curve_and_x50():
+    d = np.array([10.0, 20.0, 40.0])
+    m = np.array([1.0, 1.0, 2.0])
+    size, passing = blast.passing_curve(d, m)
+    np.testing.assert_allclose(passing, [0.25, 0.5, 1.0])
+    assert blast.x50(d, m) == pytest.approx(20.0)
+    # a Rosin-Rammler sample is fitted back
+    xs = np.geomspace(1, 300, 60)  # P(300 mm) = 1 - 3e-10: the sample's mass is all there
+    p = 1 - np.exp(-math.log(2) * (xs / 30.0) ** 1.5)
+    mass = np.diff(np.concatenate([[0.0], p]))
+    rr = blast.rosin_rammler(xs, mass)
+    assert rr["x50_mm"] == pytest.approx(30.0, rel=1e-3) and rr["uniformity"] == pytest.approx(1.5, rel=1e-3)
+
+
+# ---------------------------------------------------------------- bad configs: one clear line each
+@pytest.mark.parametrize("text, key, what", [
+    ("[borehole]\nradius = -0.05\n", "[borehole] radius", "positive"),
+    ("[borehole]\ncenter = [0.35, 0.0]\n", "[borehole] center", "outside the block"),
+    ("[borehole]\ncharge_length = 0.5\nstemming = 0.2\n", "[borehole] charge_length", "bottom"),
+    ("[pulse]\nb = 0.0\n", "[pulse] b", "must be positive"),
+    ("[pulse]\nb = -1e4\n", "[pulse] b", "must be positive"),
+    ("[boundaries]\nsides = \"absorbing\"\n", "[boundaries] sides", "non_reflecting"),
+    ("[output]\ntimes = [0.002, 0.001]\n", "[output] times", "increasing"),
+])
+def test_bad_config_values_get_one_clear_message(text, key, what):
+    with pytest.raises(SceneError) as err:
+        blast.load_config(text=text)
+    message = str(err.value)
+    assert key in message and what in message
+    assert "\n" not in message
+    assert message.startswith("<config>:")
+
+
+def test_layers_must_add_up_to_the_block_height():
+    with pytest.raises(SceneError, match=r"\[\[layers\]\] thickness: the layers add up to 0.5 m"):
+        blast.load_config(text="[[layers]]\nthickness = 0.2\n[[layers]]\nthickness = 0.3\n")
