@@ -91,8 +91,8 @@ BLAST_SCHEMA = {
     "specimen": {
         "file": ("str", None),
         "size": ("any", [0.6, 0.6, 0.6]),  # m (lx, ly, lz)
-        "r_min": ("positive", 0.012),
-        "r_max": ("positive", 0.018),
+        "r_min": ("positive", 0.015),
+        "r_max": ("positive", 0.022),
         "seed": ("natural", 0),
         "refill": ("bool", False),
         "gap_tolerance": ("fraction", 0.2),
