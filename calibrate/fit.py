@@ -224,6 +224,26 @@ class FitState(NamedTuple):
 _ARRAYS = ("u", "opt_state")  # saved as arrays; the rest of a FitState as JSON
 
 
+def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, step: float, strain_measure: str) -> dict:
+    """The mean curve's standard deviation predicted by the parameters' covariance (Laplace, of their logs):
+    sd(eps) = sqrt(g C g^T) with g_p = d (mean stress) / d log p at each point, by similarity for E_b (the stress
+    itself) and by the forward difference of the perturbed check's mean curve (``perturbed[name]``, the same seeds,
+    the same strain points) for a threshold.  Returns {"strain" (of ``strain_measure``), "stress", "sd"} (MPa) on
+    the points every curve has."""
+    stress = np.asarray(curve["axial_stress_MPa"], float)
+    n = min([len(stress)] + [len(perturbed[k]["axial_stress_MPa"]) for k in names if k in perturbed])
+    g = []
+    for k in names:
+        if k == "youngs_modulus":
+            g.append(stress[:n])
+        else:
+            g.append((np.asarray(perturbed[k]["axial_stress_MPa"], float)[:n] - stress[:n]) / step)
+    g = np.stack(g, axis=1) if g else np.zeros((n, 0))
+    var = np.einsum("ip,pq,iq->i", g, covariance, g) if g.shape[1] else np.zeros(n)
+    strain = np.asarray(curve["gauge_axial_strain" if strain_measure == "gauge" else "axial_strain"], float)[:n]
+    return {"strain": strain, "stress": stress[:n], "sd": np.sqrt(np.maximum(var, 0.0))}
+
+
 def best_check(checks: list) -> dict | None:
     """The checked point with the lowest score (the earliest of equals), or None."""
     return min(checks, key=lambda c: c["score"]) if checks else None
@@ -1138,7 +1158,7 @@ class Fitter:
         best = best_check(state.checks)
         names = [n for n in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
                  if n in self.options.fit and (n != "weibull_modulus" or final.setup.model.spec.disorder)]
-        perturbed = {}
+        perturbed, curves = {}, {}
         for n in names:
             if n == "youngs_modulus":
                 continue
@@ -1147,7 +1167,7 @@ class Fitter:
             res = self.hard_run(v, best["speed_factor"])
             n_new = 1 + self._count_tension(v)
             state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
-            perturbed[n] = res.summary
+            perturbed[n], curves[n] = res.summary, res.curve
             self.log(f"sensitivity: {n} x{math.exp(sens.STEP):.3f}: E = {self.achieved(res.summary, 'young_gpa'):.2f} GPa, "
                      f"UCS = {res.summary['ucs_mpa']:.1f} MPa")
         S = sens.sensitivity(final.summary, perturbed, names, self.young_key)
@@ -1157,7 +1177,11 @@ class Fitter:
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
                                  f"not identifiable by the targets {', '.join(keys)} (sd of its log {lap['sigma_log'][n]:.2f})"))
+        self._band = predicted_band(final.curve, curves, names, np.asarray(lap["covariance"]), sens.STEP,
+                                    self.base_config["loading"]["strain_measure"])
+        peak = int(np.argmax(self._band["stress"])) if len(self._band["stress"]) else None
         report = {"features": list(sens.FEATURES), "parameters": names, "matrix": S.tolist(), "log_step": sens.STEP,
+                  "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
                   "targets": keys, "seeds": list(final.summary.get("seeds", [])), **lap,
                   "units": "matrix: d log(feature) / d log(parameter); sigma_log: standard deviation of the log "
                            "parameter (about its relative error); features: young (the target's kind), poisson, UCS, "
@@ -1295,6 +1319,12 @@ class Fitter:
             sd = np.asarray(c["axial_stress_sd_MPa"])[pre]
             ax[0].fill_between(x[pre], sig[pre] - sd, sig[pre] + sd,
                                color=line.get_color(), alpha=0.25, lw=0, label="± 1 standard deviation over the seeds")
+        band = getattr(self, "_band", None)
+        if band is not None and len(band["stress"]):
+            k = int(np.argmax(band["stress"])) + 1
+            ax[0].fill_between(band["strain"][:k] * 100, (band["stress"] - band["sd"])[:k], (band["stress"] + band["sd"])[:k],
+                               facecolor="none", edgecolor="C3", hatch="///", lw=0,
+                               label="± 1 sd predicted by the parameters' uncertainty (Laplace)")
         if self.curve is not None:
             ax[0].plot(self.curve.axial_strain * 100, self.curve.axial_stress_mpa, "k--", label="lab curve")
         t = self.targets

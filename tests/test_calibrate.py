@@ -132,6 +132,13 @@ def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     assert r_summary["iterations"] == s_summary["iterations"] == 2
 
 
+def _growing(x) -> int:
+    """The length of the prefix of ``x`` that grows strictly (a gauge strain unloads at stress drops)."""
+    x = np.asarray(x)
+    drops = np.nonzero(np.diff(x) <= 0)[0]
+    return int(drops[0]) + 1 if len(drops) else len(x)
+
+
 @pytest.mark.slow  # 213 s beside another test file (a fit with gradient iterations); benchmarks/validation.py runs it
 def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     """A curve simulated by the hard model at chosen parameters, fitted from E_b off by 2 and both
@@ -141,7 +148,10 @@ def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     base = fitter(medium, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), config=SLOWER)
     truth = dict(base.values)
     lab = base.hard_run(truth).curve
-    curve = LabCurve(axial_strain=np.asarray(lab["axial_strain"]), axial_stress_mpa=np.asarray(lab["axial_stress_MPa"]))
+    # the lab's strain is the gauge's (the metrics' default), as long as it grows (it unloads after the peak)
+    gauge = np.asarray(lab["gauge_axial_strain"])
+    n = _growing(gauge)
+    curve = LabCurve(axial_strain=gauge[:n], axial_stress_mpa=np.asarray(lab["axial_stress_MPa"])[:n])
     from bpmjax.scenes.metrics import ucs_metrics
 
     m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
@@ -157,7 +167,8 @@ def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
     # curve misfit on the lab strains up to its peak, relative to the peak stress
     c = final.curve
     k = int(np.argmax(curve.axial_stress_mpa))
-    sim = np.interp(curve.axial_strain[: k + 1], c["axial_strain"], c["axial_stress_MPa"])
+    up = _growing(c["gauge_axial_strain"])
+    sim = np.interp(curve.axial_strain[: k + 1], c["gauge_axial_strain"][:up], c["axial_stress_MPa"][:up])
     misfit = np.sqrt(np.mean((sim - curve.axial_stress_mpa[: k + 1]) ** 2)) / m["ucs"]
     assert misfit < 0.05
     # and the parameters themselves come back (the scalings are exact up to the network's nonlinearity)
@@ -288,7 +299,8 @@ class _StandIn:
                         "quasi_static_error": qs, "quasi_static": qs <= 0.05,
                         "n_particles": 84, "n_beams": 200, "steps": 1000}
         eps = np.linspace(0.0, 1.5 * peak, 31)
-        self.curve = {"axial_strain": eps, "axial_stress_MPa": ucs * (1.0 - (eps / peak - 1.0) ** 2)}
+        self.curve = {"axial_strain": eps, "axial_stress_MPa": ucs * (1.0 - (eps / peak - 1.0) ** 2),
+                      "gauge_axial_strain": eps}
         self._fitter, self._values, self._speed_factor = fitter, values, speed_factor
 
     @property

@@ -363,7 +363,8 @@ def test_ucs_last_frame_is_the_final_state(ucs_runs):
         assert round(f["time"][-1] / dt) == s["steps"] and s["steps"] % 96  # not on the output schedule
         broken = int(f["beam_broken"][-1].sum())
     curve = np.loadtxt(full / "curve.csv", delimiter=",", skiprows=1)
-    assert broken == curve[-1, -1] == round(s["broken_fraction"] * s["n_beams"]) > 0
+    column = (full / "curve.csv").read_text().splitlines()[0].split(",").index("broken_beams")
+    assert broken == curve[-1, column] == round(s["broken_fraction"] * s["n_beams"]) > 0
 
 
 def test_resume_refuses_another_ucs_config(ucs_runs, tmp_path, capsys):

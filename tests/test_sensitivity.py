@@ -123,3 +123,23 @@ def test_the_seed_mean_derivative_agrees_with_a_16_seed_reference():
         assert np.linalg.norm(b) > 0, name  # the threshold moves the curve (a zero reference would make no check)
         assert _cosine(a, b) >= 0.9, (name, _cosine(a, b))
         assert 0.5 <= np.linalg.norm(a) / np.linalg.norm(b) <= 2.0, (name, np.linalg.norm(a) / np.linalg.norm(b))
+
+
+def test_the_predicted_band_is_the_covariance_carried_to_the_curve():
+    """calibrate.fit.predicted_band: g_E = the stress (similarity), g_theta = the perturbed curve's forward difference;
+    sd = sqrt(g C g^T) at each point, on the points every curve has, against the strain the metrics use."""
+    from calibrate.fit import predicted_band
+
+    eps = np.linspace(0.0, 3e-3, 7)
+    sig = 1e5 * eps * (1.0 - eps / 6e-3)
+    a = np.linspace(0.0, 40.0, 7)  # d sigma / d log theta, MPa
+    h = 0.1
+    curve = {"axial_stress_MPa": sig, "axial_strain": 2.0 * eps, "gauge_axial_strain": eps}
+    up = {"axial_stress_MPa": (sig + h * a)[:6]}  # one point fewer: the band stops there
+    C = np.array([[0.04, -0.01], [-0.01, 0.09]])
+    band = predicted_band(curve, {"angle_threshold": up}, ["youngs_modulus", "angle_threshold"], C, h, "gauge")
+    want = np.sqrt(sig[:6] ** 2 * C[0, 0] + a[:6] ** 2 * C[1, 1] + 2.0 * sig[:6] * a[:6] * C[0, 1])
+    np.testing.assert_allclose(band["sd"], want, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(band["strain"], eps[:6])
+    platen = predicted_band(curve, {"angle_threshold": up}, ["youngs_modulus", "angle_threshold"], C, h, "platen")
+    np.testing.assert_array_equal(platen["strain"], 2.0 * eps[:6])
