@@ -9,6 +9,7 @@ bug: the traceback, one line asking for a report, exit code 70.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .defaults import DEFAULT_CONFIG, DEFAULT_ROCK, DEFAULT_SWEEP  # noqa: F401 (re-exported for scripts)
@@ -28,6 +29,16 @@ def _enable_x64():
     cache.enable()
 
 
+def targets_arg(text: str):
+    """The targets of ``--targets``: KEY=VALUE pairs (``calibrate.targets.targets_from_string``) when the text holds
+    '=' and names no file, else a TOML file (``read_targets``)."""
+    from . import targets as tg
+
+    if "=" in text and not os.path.exists(text):
+        return tg.targets_from_string(text)
+    return tg.read_targets(text)
+
+
 def _cmd_fit(args) -> int:
     from bpmjax.scenes.ucs import load_config
 
@@ -37,7 +48,7 @@ def _cmd_fit(args) -> int:
     cfg = load_config(args.config or DEFAULT_CONFIG)
     curve = tg.read_lab_curve(args.curve) if args.curve else None
     if args.targets:
-        targets = tg.read_targets(args.targets)
+        targets = targets_arg(args.targets)
     elif args.rock or not curve:
         targets = tg.rock_targets(args.rock or DEFAULT_ROCK)
     else:
@@ -152,7 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Fit beam modulus, strain and angle thresholds (and the diameter ratio for Poisson's ratio) so that a "
             "simulated UCS test (and, for a bts_mpa target, a Brazilian test) matches the lab. Inputs: a curve (CSV: "
             "axial_strain or axial_strain_percent, axial_stress_MPa, optional lateral_strain), summary targets (TOML "
-            "[targets]: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa), or a shipped rock (--rock). With no "
+            "[targets], or KEY=VALUE pairs: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa, crack_initiation_ratio), "
+            "or a shipped rock (--rock). crack_initiation_ratio (sigma_ci / UCS, in (0, 1]) is judged and reported but "
+            "no stage fits it (see docs/calibration.md). With no "
             "inputs: Lac du Bonnet granite on the default specimen. Every hard check is the mean over --seeds "
             "disorder seeds (default 8), each target judged on the mean of the seeds' figures. Outputs in DIR: "
             "params.json (values, and +- 1 sd or 'not identifiable' for each fitted parameter), summary.json "
@@ -170,7 +183,10 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     f.add_argument("--curve", help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent)")
-    f.add_argument("--targets", help="summary targets (TOML, [targets] young_gpa / poisson / ucs_mpa / peak_strain / bts_mpa)")
+    f.add_argument("--targets", help="summary targets: a TOML file ([targets] young_gpa / poisson / ucs_mpa / peak_strain / "
+                   "bts_mpa / crack_initiation_ratio) or KEY=VALUE pairs, e.g. 'young_gpa=69, ucs_mpa=200, "
+                   "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
+                   "judged, not fitted by any stage)")
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")

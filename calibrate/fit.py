@@ -42,6 +42,11 @@ last iterate, and only a check that passes the UCS scene's quasi-static test can
 stage's second pass slows the platens until it does, ``Fitter._hard``).  The report (``summary.json``)
 gives the status, target, achieved and relative error from that check, and every check; the command's
 exit code says whether every reachable target was met.
+
+A crack initiation ratio target (``crack_initiation_ratio``, sigma_ci / UCS; achieved: the mean over the seeds of
+each seed's ``crack_initiation_mpa / ucs_mpa``) is judged like the others (report, status, exit code) but no stage
+aims at it (``JUDGED_ONLY``): the fit does not claim it, and a miss is reported as one.  Its seed spread and its row
+of the sensitivity matrix are in the report; it enters the Laplace covariance through that row.
 """
 from __future__ import annotations
 
@@ -71,17 +76,25 @@ from . import sensitivity as sens
 from .ensemble import SeedEnsemble
 from .tension import TensionCheck
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
-from .targets import TargetError
+from .targets import TargetError, crack_initiation_ratio_of
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa")
+METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio")
 NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
+# targets that are judged (report, status, exit code) but that no stage aims at: sigma_ci / UCS does not move
+# with E_b (similarity: every stress alike), would not move with both thresholds x k in a linear network (sigma_ci
+# and UCS alike), and the gradient stage's loss has no term for it; what moves it on the real specimen (the angle
+# threshold: measured d log(sigma_ci/UCS) / d log theta_th = 0.42 at the main job's point, the strain threshold
+# -0.006) is set by UCS already.  A check that misses one scores by the other targets alone, plus 1 (``Fitter.score``):
+# among the checks that miss it the best on E, UCS, ... is returned, not the one seed noise brought closest to it.
+# It enters the Laplace covariance through its sensitivity row (``calibrate.sensitivity``).
+JUDGED_ONLY = ("crack_initiation_ratio",)
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 # the least |d log BTS / d log strain_threshold| the tension stage steps on (below it BTS is set by something else)
 MIN_TENSION_SLOPE = 0.1
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
-               "bts_mpa": "BTS"}
+               "bts_mpa": "BTS", "crack_initiation_ratio": "crack initiation / UCS"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 # measured on the gauge, the default job's specimen gives Poisson's ratios 0.37 (1/12) to 0.24 (1/3) and 0.14 (1/2);
 # 1/2 is the stubbiest beam kept (Euler-Bernoulli beams neglect shear deformation, which grows with d/L)
@@ -531,19 +544,26 @@ class Fitter:
         the targets ``within_tolerance`` judges (<= 1: every one met).  A run that is not quasi-static
         scores no better than 1 + its error (it cannot be the answer while a quasi-static one exists).  A judged
         target whose test did not run at the point (BTS, before the tension stage) adds 1: the point ranks by the
-        rest, below any point where every target was measured and met."""
+        rest, below any point where every target was measured and met.  A judged target no stage aims at
+        (``JUDGED_ONLY``: the crack initiation ratio) enters the largest error while it is met; missed (or not
+        defined) it adds 1 instead, as an unmeasured one does: the point is not met and ranks by the other
+        targets, so that among the points that miss a ratio no stage aims at, the best on the others is returned."""
         worst, unmeasured = 0.0, False
         for key in self._judged(reachable):
             if key == "bts_mpa" and key not in summary:  # its test not run at this point (before the tension
                 unmeasured = True                         # stage): ranked after every measured miss
                 continue
             err = abs(self.achieved(summary, key) / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
+            if key in JUDGED_ONLY and not err <= 1.0:  # missed or NaN: not met, ranked by the rest
+                unmeasured = True
+                continue
             worst = max(worst, err if math.isfinite(err) else math.inf)
         if not summary.get("quasi_static", True):
             worst = max(worst, 1.0 + summary["quasi_static_error"])
         if not summary.get("tension_quasi_static", True):
             worst = max(worst, 1.0 + summary["tension_quasi_static_error"])
-        return 1.0 + worst if unmeasured else worst
+        # strictly above 1 (not met) even where every other target is met exactly (an E_b-by-similarity point)
+        return max(1.0 + worst, math.nextafter(1.0, math.inf)) if unmeasured else worst
 
     def _add_check(self, state: FitState, values: dict, summary: dict, source: str, verified: bool = True) -> FitState:
         """``state`` with one more checked point (its hard run's ``summary``; ``verified`` False: figures
@@ -567,7 +587,7 @@ class Fitter:
         fix = young_t / young
         values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
         predicted = dict(summary)
-        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa"):
+        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crack_initiation_mpa"):
             if k in summary:
                 predicted[k] = summary[k] * fix
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
@@ -575,8 +595,22 @@ class Fitter:
 
     def achieved(self, summary: dict, key: str) -> float:
         """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
-        for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says."""
+        for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says; for
+        crack_initiation_ratio the mean over the seeds of each seed's crack_initiation_mpa / ucs_mpa, or the
+        summary's own ratio for one run (``calibrate.targets.crack_initiation_ratio_of``; NaN where one is missing)."""
+        if key == "crack_initiation_ratio":
+            return crack_initiation_ratio_of(summary)
         return float(summary.get(self.young_key if key == "young_gpa" else key, math.nan))
+
+    @staticmethod
+    def seed_ratios(summary: dict) -> np.ndarray | None:
+        """Each seed's crack_initiation_mpa / ucs_mpa (NaN where its UCS is not positive) of a seed ensemble's
+        ``summary`` (``seed_metrics``), or None for one run."""
+        sm = summary.get("seed_metrics") or {}
+        if "crack_initiation_mpa" not in sm or "ucs_mpa" not in sm:
+            return None
+        ci, ucs = np.asarray(sm["crack_initiation_mpa"], float), np.asarray(sm["ucs_mpa"], float)
+        return np.where(ucs > 0, ci / np.where(ucs > 0, ucs, 1.0), np.nan)
 
     def _platen_end(self, state: FitState) -> float:
         """The platen strain a gradient-stage run goes to: ``past_peak`` x the peak target, which is a strain of
@@ -986,7 +1020,8 @@ class Fitter:
                 source = f"iteration {it + 1}"
                 state, last_hard = self._hard(state, state.values, source)
                 hard = dict(last_hard.summary)
-                row.update({f"hard_{k}": float(hard.get(k, math.nan)) for k in dict.fromkeys((*METRICS, self.young_key))})
+                row.update({f"hard_{k}": float(self.achieved(hard, k) if k in JUDGED_ONLY else hard.get(k, math.nan))
+                            for k in dict.fromkeys((*METRICS, self.young_key))})
                 # the similarity-corrected point (E met exactly) is a check of its own, and the iterate moves there
                 state, fix, check = self._by_similarity(state, hard, source, young_t)
                 if check is not None:
@@ -1204,6 +1239,9 @@ class Fitter:
             if key == "young_gpa":
                 entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
             spread = s.get("seed_spread", {}).get(self.young_key if key == "young_gpa" else key)
+            if key == "crack_initiation_ratio":  # the spread of each seed's ratio (ddof 1, as the others')
+                per = self.seed_ratios(s)
+                spread = None if per is None else (float(np.std(per, ddof=1)) if len(per) > 1 else 0.0)
             if spread is not None:  # achieved is the mean over the seeds; how far the seeds scatter about it
                 entry["seed_spread"] = spread
                 entry["standard_error"] = spread / math.sqrt(len(s["seeds"]))
@@ -1219,6 +1257,13 @@ class Fitter:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             if key == "bts_mpa" and self.tension_slope is not None:
                 entry["d_log_bts_d_log_strain_threshold"] = self.tension_slope  # as the tension stage measured it
+            if key in JUDGED_ONLY and target is not None:
+                entry["fitted_by"] = ("no stage: judged and reported only (E_b leaves it unchanged, the scaling "
+                                      "stage sets the angle threshold by UCS, the gradient loss has no term for it); "
+                                      "it enters the Laplace covariance through its sensitivity row")
+                if uncertainty is not None:  # how the fitted parameters move it, at the returned point
+                    row = uncertainty["matrix"][uncertainty["features"].index(key)]
+                    entry["d_log_d_log_parameter"] = dict(zip(uncertainty["parameters"], row))
             metrics[key] = entry
         for key in self.not_fitted:
             metrics[key] = {"target": getattr(t, key), "achieved": None, "relative_error": None,
@@ -1231,6 +1276,9 @@ class Fitter:
                       f"{s['quasi_static_error'] * 100:.1f} %) after {QS_RETRIES} slower runs")
         elif missed:
             status = f"failed: outside tolerance: {', '.join(missed)} (best of {len(state.checks)} hard checks: {best['source']})"
+            unfitted = [k for k in missed if k in JUDGED_ONLY]
+            if unfitted:
+                status += f" ({', '.join(unfitted)}: judged, but no stage fits it)"
         else:
             status = "converged: every reachable target within tolerance"
             if unreachable:

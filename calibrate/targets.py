@@ -9,9 +9,12 @@ what is wrong and how to fix it (``TargetError``):
   bulging specimen has negative lateral strain).  Lines starting with ``#`` are comments; other
   columns are ignored, so a simulated ``curve.csv`` reads as well.
 * **summary targets** (``read_targets``, ``rock_targets``, ``targets_from_curve``): E (GPa),
-  Poisson's ratio, UCS (MPa), peak strain (fraction) and the Brazilian tensile strength ``bts_mpa``
-  (MPa, the ``bts_mpa`` of a ``bpmjax brazilian`` summary), each optional, with a relative tolerance
-  and a weight per metric.
+  Poisson's ratio, UCS (MPa), peak strain (fraction), the Brazilian tensile strength ``bts_mpa``
+  (MPa, the ``bts_mpa`` of a ``bpmjax brazilian`` summary) and the crack initiation ratio
+  ``crack_initiation_ratio`` (sigma_ci / UCS, dimensionless, in (0, 1]: the UCS scene's
+  ``crack_initiation_mpa`` over its ``ucs_mpa``), each optional, with a relative tolerance and a weight
+  per metric.  ``targets_from_string`` reads them from one line (``--targets "ucs_mpa=200,
+  crack_initiation_ratio=0.45"``).
 
 Metrics of a curve are always computed by ``bpmjax.metrics.ucs_metrics``, the same code that runs on
 simulated curves, so E, nu and UCS mean the same on both sides.  NumPy only.
@@ -42,12 +45,14 @@ __all__ = [
     "read_lab_curve",
     "SummaryTargets",
     "read_targets",
+    "targets_from_string",
     "Rock",
     "ROCKS",
     "rock_targets",
     "list_rocks",
     "targets_from_curve",
     "summary_from_metrics",
+    "crack_initiation_ratio_of",
     "common_strain_grid",
     "resample",
     "METRICS",
@@ -64,8 +69,9 @@ MAX_STRAIN = 0.2  # a larger strain (as a fraction) is taken as a unit mistake (
 MAX_STRESS_MPA = 1e4  # a larger stress is taken as a unit mistake (Pa)
 LATERAL_RATIO = 5.0  # lateral strain this many times the largest axial strain is taken as percent
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa")
-UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction", "bts_mpa": "MPa"}
+METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio")
+UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction", "bts_mpa": "MPa",
+         "crack_initiation_ratio": "-"}
 YOUNG_KINDS = ("tangent", "secant")
 
 # CSV column names
@@ -344,6 +350,10 @@ def _check_value(metric: str, v, where: str) -> float:
     v = float(v)
     if not math.isfinite(v):
         raise TargetError(f"{where}: must be a finite number, got {v}")
+    if metric == "crack_initiation_ratio" and not 0 < v <= 1:
+        hint = f"; did you give percent? write {v / 100:g}" if 10 <= v <= 100 else ""
+        raise TargetError(f"{where}: {v:g} is outside (0, 1]: crack_initiation_ratio is the crack initiation stress "
+                          f"over UCS (sigma_ci / UCS), a plain ratio such as 0.45{hint}")
     if v <= 0:
         raise TargetError(f"{where}: must be positive, got {v:g}" +
                           ("; strains are compression positive" if metric == "peak_strain" else ""))
@@ -391,7 +401,10 @@ class SummaryTargets:
     young_gpa: Young's modulus, GPa (``young_kind``: "tangent" at 50 % of peak, or "secant" 0–50 %).
     poisson: Poisson's ratio (0 < nu < 0.5).  ucs_mpa: peak stress, MPa.  peak_strain: fraction.
     bts_mpa: Brazilian tensile strength 2 P_max / (pi D t), MPa (``bpmjax brazilian``; the fit's tension stage,
-    ``calibrate.tension``).
+    ``calibrate.tension``).  crack_initiation_ratio: sigma_ci / UCS, dimensionless in (0, 1] (the UCS scene's
+    ``crack_initiation_mpa``, where the broken beams reach 2 % of their count at the peak, over its ``ucs_mpa``;
+    the fit judges it on the mean over the seeds of each seed's ratio).  It is the last field, so that positional
+    arguments of older scripts keep their meaning.
     weight / tolerance: per metric (keys from ``METRICS``); filled with DEFAULT_WEIGHT / DEFAULT_TOLERANCE
     for each given metric.  tolerance is relative (0.03 = within 3 %).  spread: published +/- scatter of
     a metric, in its own unit, where known.  source: where the figures come from.
@@ -408,6 +421,7 @@ class SummaryTargets:
     source: str = ""
     young_kind: str = "tangent"
     warnings: tuple[str, ...] = field(default=(), compare=False)
+    crack_initiation_ratio: float | None = None
 
     def __post_init__(self):
         where = self.source or "SummaryTargets"
@@ -445,11 +459,15 @@ class SummaryTargets:
         """(simulated - target) / target for each given metric.
 
         ``simulated`` uses the same keys and units (e.g. the simulator's summary.json, or
-        ``summary_from_metrics(ucs_metrics(...))``); a missing key or NaN gives NaN.
+        ``summary_from_metrics(ucs_metrics(...))``); a missing key or NaN gives NaN.  crack_initiation_ratio,
+        when ``simulated`` has no such key, is ``crack_initiation_ratio_of(simulated)`` (a UCS summary.json has
+        crack_initiation_mpa and ucs_mpa).
         """
         out = {}
         for m, t in self.values().items():
             s = simulated.get(m)
+            if m == "crack_initiation_ratio" and s is None:
+                s = crack_initiation_ratio_of(simulated)
             out[m] = (float(s) - t) / t if s is not None else float("nan")
         return out
 
@@ -514,6 +532,30 @@ def _parse_targets_table(table, where: str) -> dict:
     if not any(m in kw for m in METRICS):
         raise TargetError(f"{where}: no metric given; set at least one of {', '.join(METRICS)}")
     return kw
+
+
+def targets_from_string(text: str, where: str = "--targets") -> SummaryTargets:
+    """Summary targets from one line of ``KEY=VALUE`` pairs separated by commas, each value a number or a TOML
+    inline table as in a ``[targets]`` table: ``"ucs_mpa=200, crack_initiation_ratio={ value = 0.45,
+    tolerance = 0.1 }"``.  The same checks and messages as ``read_targets``, prefixed with ``where``."""
+    if not isinstance(text, str) or "=" not in text:
+        raise TargetError(f"{where}: {text!r} is not KEY=VALUE pairs; write e.g. {where} 'young_gpa=69, ucs_mpa=200, "
+                          f"crack_initiation_ratio=0.45', or give a TOML file with a [targets] table")
+    if "\n" in text or "\r" in text:
+        raise TargetError(f"{where}: the targets must be on one line (KEY=VALUE pairs separated by commas)")
+    try:
+        data = tomllib.loads(f"targets = {{ {text} }}")
+    except tomllib.TOMLDecodeError as e:
+        e = re.sub(r"\s*\(at line \d+, column \d+\)", "", str(e))  # the columns of the wrapped text, not the user's
+        raise TargetError(f"{where}: {text!r} is not KEY=VALUE pairs separated by commas ({e}); write e.g. "
+                          f"{where} 'ucs_mpa=200, crack_initiation_ratio=0.45'") from None
+    except RecursionError:
+        raise TargetError(f"{where}: tables nested too deeply; flatten them") from None
+    if list(data) != ["targets"]:
+        raise TargetError(f"{where}: {text!r} is not KEY=VALUE pairs separated by commas; write e.g. "
+                          f"{where} 'ucs_mpa=200, crack_initiation_ratio=0.45'")
+    kw = _parse_targets_table(data["targets"], f"{where}:")
+    return SummaryTargets(**kw, source=f"{where} {text}")
 
 
 def _load_toml(path: str, what: str) -> dict:
@@ -651,6 +693,20 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
 
 # --------------------------------------------------------------------------------------------------
 # curves as targets
+
+
+def crack_initiation_ratio_of(summary: Mapping) -> float:
+    """sigma_ci / UCS of a UCS summary (``bpmjax ucs`` summary.json, or a seed ensemble's): the mean over the seeds of
+    each seed's ``crack_initiation_mpa / ucs_mpa`` where the summary has ``seed_metrics`` with both, else its own
+    ``crack_initiation_mpa / ucs_mpa``; NaN where a figure is missing or a UCS is not positive."""
+    sm = summary.get("seed_metrics") or {}
+    if "crack_initiation_mpa" in sm and "ucs_mpa" in sm:
+        ci, ucs = np.asarray(sm["crack_initiation_mpa"], float), np.asarray(sm["ucs_mpa"], float)
+        return float(np.mean(np.where(ucs > 0, ci / np.where(ucs > 0, ucs, 1.0), np.nan)))
+    ci, ucs = summary.get("crack_initiation_mpa"), summary.get("ucs_mpa")
+    if ci is None or ucs is None or not float(ucs) > 0:
+        return math.nan
+    return float(ci) / float(ucs)
 
 
 def summary_from_metrics(m: Mapping[str, float], young_kind: str = "tangent") -> dict[str, float]:

@@ -308,9 +308,11 @@ class _StandIn:
         return self._fitter.ucs_setup(self._values, "hard", self._speed_factor)
 
 
-def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None, **opts):
+def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None, stand_in=None, **opts):
     """A fitter whose hard runs are ``_StandIn`` (counted in ``f.calls``; the call after ``interrupt_after``
-    raises KeyboardInterrupt, as Ctrl-C would); ``setups``: another stand-in fitter's built set-ups."""
+    raises KeyboardInterrupt, as Ctrl-C would); ``setups``: another stand-in fitter's built set-ups; ``stand_in``:
+    another class of the same signature."""
+    stand_in = stand_in or _StandIn
     f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"),
                **opts)
     e0, t0 = f.values["youngs_modulus"], f.values["angle_threshold"]
@@ -322,7 +324,7 @@ def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None,
         if f.calls == interrupt_after:
             raise KeyboardInterrupt
         f.calls += 1
-        return _StandIn(f, values, speed_factor, e0, t0)
+        return stand_in(f, values, speed_factor, e0, t0)
 
     f.simulate_hard = simulate_hard
     return f
@@ -521,3 +523,112 @@ def test_the_uncertainty_stage_reports_what_the_targets_determine(specimen, tmp_
     assert params["strain_threshold"]["identifiable"] is False and params["strain_threshold"]["sigma"] is None
     assert params["strain_threshold"]["fitted"].startswith("not identifiable")
     assert "strain_threshold not identifiable" in summary["status"]
+
+
+class _StandInCracking(_StandIn):
+    """The stand-in with sigma_ci / UCS = 0.4 k^0.5 (k the angle threshold's scale), so that the ratio moves."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        self.summary["crack_initiation_mpa"] = 0.4 * (values["angle_threshold"] / t0) ** 0.5 * self.summary["ucs_mpa"]
+
+
+#: the seeds of ``_StandInSeeds``: each seed's UCS factor and sigma_ci / UCS
+SEED_UCS, SEED_RATIO = (0.9, 1.0, 1.1), (0.3, 0.4, 0.5)
+
+
+class _StandInSeeds(_StandIn):
+    """The stand-in as a seed ensemble of three: seed i has UCS x SEED_UCS[i] and sigma_ci / UCS = SEED_RATIO[i];
+    the summary's crack_initiation_mpa and ucs_mpa are the seed means (their ratio, 0.4067, is not the mean of the
+    ratios, 0.4)."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        s = self.summary
+        ucs = [s["ucs_mpa"] * u for u in SEED_UCS]
+        ci = [u * r for u, r in zip(ucs, SEED_RATIO)]
+        s.update(seeds=[0, 1, 2], ucs_mpa=float(np.mean(ucs)), crack_initiation_mpa=float(np.mean(ci)),
+                 seed_metrics={"ucs_mpa": ucs, "crack_initiation_mpa": ci},
+                 seed_spread={"ucs_mpa": float(np.std(ucs, ddof=1)), "crack_initiation_mpa": float(np.std(ci, ddof=1))})
+
+
+def test_a_crack_initiation_ratio_target_is_judged(specimen, tmp_path):
+    """sigma_ci / UCS as a target (stand-in: 0.4 at every point, as crack_initiation_mpa / ucs_mpa of its summary):
+    met, the fit converges and reports it; missed, the fit fails, says so in its status (exit code 4) and still
+    returns the point it returns without that target (a ratio no stage aims at does not pick the point)."""
+    from calibrate.fit import best_check
+
+    base = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0)
+    f0 = _stand_in_fitter(specimen, base, runs=4)
+    s0, p0, _ = f0.run(str(tmp_path / "none"), progress=False)
+    assert s0["converged"] and s0["metrics"]["crack_initiation_ratio"]["target"] is None
+    assert s0["metrics"]["crack_initiation_ratio"]["achieved"] == pytest.approx(0.4, rel=1e-12)  # reported anyway
+
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, crack_initiation_ratio=0.4),
+                         runs=4, setups=f0._setups)
+    summary, params, _ = f.run(str(tmp_path / "met"), progress=False)
+    m = summary["metrics"]["crack_initiation_ratio"]
+    assert summary["converged"], summary["status"]
+    assert m["status"] == "within tolerance" and m["target"] == 0.4 and m["tolerance"] == 0.03
+    assert m["achieved"] == pytest.approx(0.4, rel=1e-12) and abs(m["relative_error"]) < 1e-12
+    assert m["fitted_by"].startswith("no stage")
+    assert all(c["achieved"]["crack_initiation_ratio"] == pytest.approx(0.4, rel=1e-12) for c in summary["checks"])
+
+    f2 = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, crack_initiation_ratio=0.5),
+                          runs=4, setups=f0._setups)
+    summary2, params2, _ = f2.run(str(tmp_path / "missed"), progress=False)
+    m2 = summary2["metrics"]["crack_initiation_ratio"]
+    assert not summary2["converged"] and summary2["status"].startswith("failed: outside tolerance: crack_initiation_ratio")
+    assert "crack_initiation_ratio: judged, but no stage fits it" in summary2["status"]
+    assert m2["status"] == "outside tolerance" and m2["relative_error"] == pytest.approx(0.4 / 0.5 - 1.0, rel=1e-12)
+    for key in ("young_gpa", "ucs_mpa"):
+        assert summary2["metrics"][key]["status"] == "within tolerance"
+        assert summary2["metrics"][key]["achieved"] == s0["metrics"][key]["achieved"]
+    assert summary2["best_check"] == s0["best_check"] and params2 == p0
+    best = best_check(summary2["checks"])
+    assert not best["within"] and best["score"] > 1.0
+    # the score of a miss: 1 + the largest error of the other targets, which the run without the ratio gives
+    assert best["score"] == pytest.approx(1.0 + best_check(s0["checks"])["score"], rel=1e-12)
+    with open(tmp_path / "missed" / "summary.json") as fh:
+        assert json.load(fh)["metrics"]["crack_initiation_ratio"]["status"] == "outside tolerance"
+
+
+def test_the_crack_initiation_ratio_is_the_mean_of_the_seeds_ratios(specimen, tmp_path):
+    """Achieved = the mean over the seeds of each seed's sigma_ci / UCS (0.4), not the ratio of the seed means
+    (0.4067, which misses a 1 % tolerance); its seed spread and standard error are those of the seeds' ratios."""
+    ratio_of_means = float(np.mean([u * r for u, r in zip(SEED_UCS, SEED_RATIO)]) / np.mean(SEED_UCS))
+    assert abs(ratio_of_means / 0.4 - 1.0) > 0.01  # the two definitions differ by more than the tolerance below
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, crack_initiation_ratio=0.4,
+                             tolerance={"crack_initiation_ratio": 0.01})
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_StandInSeeds)
+    summary, _, _ = f.run(str(tmp_path), progress=False)
+    m = summary["metrics"]["crack_initiation_ratio"]
+    assert summary["converged"] and m["status"] == "within tolerance", summary["status"]
+    assert m["achieved"] == pytest.approx(float(np.mean(SEED_RATIO)), rel=1e-12)
+    assert m["seed_spread"] == pytest.approx(float(np.std(SEED_RATIO, ddof=1)), rel=1e-12)
+    assert m["standard_error"] == pytest.approx(m["seed_spread"] / math.sqrt(3), rel=1e-12)
+    assert all(c["achieved"]["crack_initiation_ratio"] == pytest.approx(0.4, rel=1e-12) for c in summary["checks"])
+
+
+def test_a_crack_initiation_ratio_enters_the_laplace_covariance(specimen, tmp_path):
+    """A ratio that moves with the angle threshold (sigma_ci / UCS = 0.4 k^0.5): its row of S is read back (0.5 for
+    the angle threshold, 0 for the others), the report gives it, and the Laplace covariance of the closed form has
+    it as a third row, (J^T W J + I)^-1, W = 1 / tolerance^2; the ratio, far from 0.2, is reported missed."""
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, crack_initiation_ratio=0.2,
+                             tolerance={"crack_initiation_ratio": 0.05})
+    f = _stand_in_fitter(specimen, targets, runs=4, uncertainty=True, stand_in=_StandInCracking)
+    t0 = f.values["angle_threshold"]
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    m = summary["metrics"]["crack_initiation_ratio"]
+    assert not summary["converged"] and m["status"] == "outside tolerance"
+    k = params["angle_threshold"]["value"] / t0
+    assert m["achieved"] == pytest.approx(0.4 * k**0.5, rel=1e-9)
+    u = summary["sensitivity"]
+    assert "crack_initiation_ratio" in u["targets"]
+    assert m["d_log_d_log_parameter"] == pytest.approx({"youngs_modulus": 0.0, "strain_threshold": 0.0,
+                                                        "angle_threshold": 0.5}, abs=1e-9)
+    J = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.9], [0.0, 0.0, 0.5]])
+    W = np.diag([1 / 0.03**2, 1 / 0.03**2, 1 / 0.05**2])
+    cov = np.linalg.inv(J.T @ W @ J + np.eye(3))
+    assert params["angle_threshold"]["sigma_relative"] == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
+    assert params["youngs_modulus"]["sigma_relative"] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)

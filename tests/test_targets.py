@@ -23,7 +23,9 @@ from calibrate.targets import (
     rock_targets,
     summary_from_metrics,
     targets_from_curve,
+    targets_from_string,
 )
+from calibrate.targets import crack_initiation_ratio_of
 
 E0 = 50e3  # MPa (50 GPa)
 NU0 = 0.22
@@ -449,6 +451,15 @@ def test_targets_round_trip(tmp_path):
         ("[target]\nucs_mpa = 200.0\n", ["target", "did you mean 'targets'"]),
         ("source = 3\n[targets]\nucs_mpa = 200.0\n", ["source", "string"]),
         ("[targets]\nucs_mpa = = 200\n", ["not valid TOML", "line 2"]),
+        ("[targets]\ncrack_initiation_ratio = 1.2\n", ["crack_initiation_ratio", "outside (0, 1]", "sigma_ci / UCS"]),
+        ("[targets]\ncrack_initiation_ratio = 0.0\n", ["crack_initiation_ratio", "outside (0, 1]"]),
+        ("[targets]\ncrack_initiation_ratio = -0.4\n", ["crack_initiation_ratio", "outside (0, 1]"]),
+        ("[targets]\ncrack_initiation_ratio = 45\n", ["crack_initiation_ratio", "outside (0, 1]", "percent", "0.45"]),
+        ("[targets]\ncrack_initiation_ratio = { value = 1.5 }\n", ["crack_initiation_ratio.value", "outside (0, 1]"]),
+        ("[targets]\ncrack_initiation_ratio = \"0.45\"\n", ["crack_initiation_ratio", "must be a number", "str"]),
+        ("[targets]\ncrack_initiation = 0.45\n", ["unknown metric", "did you mean 'crack_initiation_ratio'"]),
+        ("[targets]\ncrack_initiation_ratio = { value = 0.45, kind = \"x\" }\n",
+         ["crack_initiation_ratio", "unknown key 'kind'"]),
     ],
 )
 def test_read_targets_errors(tmp_path, body, words):
@@ -474,3 +485,84 @@ def test_summary_targets_checks():
         SummaryTargets(ucs_mpa=100.0, weight={"ucs": 1.0})
     with pytest.raises(TargetError, match="has no value"):
         SummaryTargets(ucs_mpa=100.0, tolerance={"poisson": 0.1})
+
+
+# ---------------------------------------------------------------------------------------- crack initiation ratio
+
+
+def test_crack_initiation_ratio_target(tmp_path):
+    """sigma_ci / UCS as a target: TOML (number or table), the library, a round trip; (0, 1] accepted, ends included
+    at 1; the older positional order of SummaryTargets unchanged (the new field is the last)."""
+    p = write(tmp_path, "[targets]\nucs_mpa = 200.0\ncrack_initiation_ratio = { value = 0.45, tolerance = 0.1, "
+                        "spread = 0.05 }\n")
+    t = read_targets(p)
+    assert t.crack_initiation_ratio == 0.45 and t.values() == {"ucs_mpa": 200.0, "crack_initiation_ratio": 0.45}
+    assert t.tolerance["crack_initiation_ratio"] == 0.1 and t.weight["crack_initiation_ratio"] == 1.0
+    assert t.spread == {"crack_initiation_ratio": 0.05}
+    assert read_targets(write(tmp_path, t.to_toml(), name="back.toml")) == t
+    assert read_targets(write(tmp_path, "[targets]\ncrack_initiation_ratio = 0.4\n", name="plain.toml")).tolerance == {
+        "crack_initiation_ratio": DEFAULT_TOLERANCE}
+    assert SummaryTargets(crack_initiation_ratio=1.0).crack_initiation_ratio == 1.0  # sigma_ci at the peak: allowed
+    old = SummaryTargets(69.0, 0.26, 200.0)  # positional: young_gpa, poisson, ucs_mpa as before
+    assert (old.young_gpa, old.poisson, old.ucs_mpa, old.crack_initiation_ratio) == (69.0, 0.26, 200.0, None)
+    for bad in (0.0, -0.1, 1.0 + 1e-9, float("nan")):
+        with pytest.raises(TargetError, match="crack_initiation_ratio") as e:
+            SummaryTargets(ucs_mpa=200.0, crack_initiation_ratio=bad, source="lab")
+        assert "\n" not in str(e.value) and str(e.value).startswith("lab: crack_initiation_ratio")
+    with pytest.raises(TargetError, match="has no value"):
+        SummaryTargets(ucs_mpa=100.0, tolerance={"crack_initiation_ratio": 0.1})
+    # judged on a UCS summary.json, which has crack_initiation_mpa and ucs_mpa, not the ratio itself
+    t = SummaryTargets(ucs_mpa=100.0, crack_initiation_ratio=0.4, tolerance={"crack_initiation_ratio": 0.05})
+    ucs_summary = {"ucs_mpa": 100.0, "crack_initiation_mpa": 42.0}
+    assert t.relative_errors(ucs_summary)["crack_initiation_ratio"] == pytest.approx(42.0 / 100.0 / 0.4 - 1.0)
+    assert t.matched(ucs_summary)["crack_initiation_ratio"] and not t.matched({"ucs_mpa": 100.0, "crack_initiation_mpa": 43.0})["crack_initiation_ratio"]
+    assert np.isnan(t.relative_errors({"ucs_mpa": 100.0})["crack_initiation_ratio"])
+    # a seed ensemble's summary: the mean of the seeds' ratios (0.4 here), not the ratio of their means (0.4067)
+    seeds = {"ucs_mpa": 100.0, "crack_initiation_mpa": 122.0 / 3,
+             "seed_metrics": {"ucs_mpa": [90.0, 100.0, 110.0], "crack_initiation_mpa": [27.0, 40.0, 55.0]}}
+    assert crack_initiation_ratio_of(seeds) == pytest.approx((0.3 + 0.4 + 0.5) / 3, rel=1e-12)
+    assert crack_initiation_ratio_of(ucs_summary) == pytest.approx(0.42, rel=1e-12)
+    assert np.isnan(crack_initiation_ratio_of({"ucs_mpa": 0.0, "crack_initiation_mpa": 1.0}))
+
+
+def test_targets_from_a_command_line_string():
+    """--targets KEY=VALUE pairs: numbers or inline tables, the same checks and messages as a [targets] table,
+    one line each, naming --targets and the key."""
+    t = targets_from_string("young_gpa=69, ucs_mpa=200, crack_initiation_ratio=0.45")
+    assert t.values() == {"young_gpa": 69.0, "ucs_mpa": 200.0, "crack_initiation_ratio": 0.45}
+    assert t.tolerance == dict.fromkeys(t.values(), DEFAULT_TOLERANCE) and "--targets" in t.source
+    t = targets_from_string("crack_initiation_ratio = { value = 0.4, tolerance = 0.1 },ucs_mpa=150")
+    assert t.crack_initiation_ratio == 0.4 and t.tolerance["crack_initiation_ratio"] == 0.1 and t.ucs_mpa == 150.0
+    for text, words in (
+        ("crack_initiation_ratio=1.5", ["--targets: crack_initiation_ratio", "outside (0, 1]"]),
+        ("crack_initiation_ratio=0", ["--targets: crack_initiation_ratio", "outside (0, 1]"]),
+        ("crack_initiation_ratio=45", ["crack_initiation_ratio", "percent", "0.45"]),
+        ("crack_initiaton_ratio=0.4", ["unknown metric", "did you mean 'crack_initiation_ratio'"]),
+        ("ucs_mpa=200,,", ["not KEY=VALUE pairs", "ucs_mpa=200, crack_initiation_ratio=0.45"]),
+        ("ucs_mpa=200}, x={a=1", ["not KEY=VALUE pairs"]),
+        ("ucs_mpa=200\ncrack_initiation_ratio=0.4", ["one line"]),
+        ("ucs_mpa", ["not KEY=VALUE pairs", "TOML file"]),
+    ):
+        with pytest.raises(TargetError) as e:
+            targets_from_string(text)
+        msg = str(e.value)
+        assert msg.startswith("--targets") and "\n" not in msg, msg
+        for w in words:
+            assert w in msg, (text, msg)
+
+
+def test_the_targets_option_reads_a_string_or_a_file(tmp_path):
+    """bpmjax-calibrate fit --targets: KEY=VALUE pairs, or a TOML file (also one whose name holds '='); --help names
+    the new key."""
+    from calibrate.cli import build_parser, targets_arg
+
+    assert targets_arg("ucs_mpa=200,crack_initiation_ratio=0.45").crack_initiation_ratio == 0.45
+    p = write(tmp_path, "[targets]\nucs_mpa = 150.0\ncrack_initiation_ratio = 0.3\n", name="a=b.toml")
+    t = targets_arg(p)
+    assert (t.ucs_mpa, t.crack_initiation_ratio, t.source) == (150.0, 0.3, p)
+    with pytest.raises(TargetError, match="no such file"):
+        targets_arg(str(tmp_path / "none.toml"))
+    sub = next(a for a in build_parser()._actions if a.dest == "command").choices["fit"]
+    text = " ".join(sub.format_help().split())
+    assert "crack_initiation_ratio" in next(a.help for a in sub._actions if a.dest == "targets")
+    assert "crack_initiation_ratio=0.45" in text.replace(" ", "")
