@@ -171,7 +171,7 @@ def build_parser() -> argparse.ArgumentParser:
             "params.json (values, and +- 1 sd or 'not identifiable' for each fitted parameter), summary.json "
             "(status; target / achieved / error / seed spread of the best quasi-static hard-breakage check; the "
             "sensitivity matrix), history.csv, fit.png, calibrated.toml, specimen.h5, and the fit's records for "
-            "--resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes about 4 minutes on 2 "
+            "--resume (fit_state.npz, fit_runs.json, fit_inputs.json). The default job takes about 3 minutes on 2 "
             "CPU cores."
         ),
         epilog=(
@@ -203,8 +203,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--tension-runs", type=_positive_int, default=4,
                    help="Brazilian checks at most for a BTS target (bts_mpa; the strain threshold; default 4)")
     f.add_argument("--no-uncertainty", action="store_true",
-                   help="skip the sensitivity matrix and the parameters' standard deviations at the end (saves one "
-                   "hard check per fitted threshold)")
+                   help="skip the sensitivity matrix and the parameters' standard deviations at the end (saves two "
+                   "hard checks per fitted threshold: the central differences at e^+-0.1)")
     f.add_argument("--out", required=True, help="output directory")
     f.add_argument("--resume", action="store_true",
                    help="continue an interrupted fit in DIR (fit_state.npz, fit_runs.json) with the same inputs: "

@@ -237,18 +237,23 @@ class FitState(NamedTuple):
 _ARRAYS = ("u", "opt_state")  # saved as arrays; the rest of a FitState as JSON
 
 
-def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, step: float, strain_measure: str) -> dict:
+def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, step: float, strain_measure: str,
+                   lower: dict | None = None) -> dict:
     """The mean curve's standard deviation predicted by the parameters' covariance (Laplace, of their logs):
     sd(eps) = sqrt(g C g^T) with g_p = d (mean stress) / d log p at each point, by similarity for E_b (the stress
-    itself) and by the forward difference of the perturbed check's mean curve (``perturbed[name]``, the same seeds,
-    the same strain points) for a threshold.  Returns {"strain" (of ``strain_measure``), "stress", "sd"} (MPa) on
-    the points every curve has."""
+    itself) and for a threshold by the forward difference of the perturbed check's mean curve (``perturbed[name]``,
+    at e^step, the same seeds, the same strain points), or the central one where ``lower[name]`` (at e^-step) is
+    given.  Returns {"strain" (of ``strain_measure``), "stress", "sd"} (MPa) on the points every curve has."""
+    lower = lower or {}
     stress = np.asarray(curve["axial_stress_MPa"], float)
-    n = min([len(stress)] + [len(perturbed[k]["axial_stress_MPa"]) for k in names if k in perturbed])
+    n = min([len(stress)] + [len(c[k]["axial_stress_MPa"]) for c in (perturbed, lower) for k in names if k in c])
     g = []
     for k in names:
         if k == "youngs_modulus":
             g.append(stress[:n])
+        elif k in lower:
+            g.append((np.asarray(perturbed[k]["axial_stress_MPa"], float)[:n]
+                      - np.asarray(lower[k]["axial_stress_MPa"], float)[:n]) / (2.0 * step))
         else:
             g.append((np.asarray(perturbed[k]["axial_stress_MPa"], float)[:n] - stress[:n]) / step)
     g = np.stack(g, axis=1) if g else np.zeros((n, 0))
@@ -1187,35 +1192,43 @@ class Fitter:
         return cov
 
     def fit_uncertainty(self, state: FitState, final):
-        """The sensitivity matrix d log feature / d log parameter at the best check (forward differences of the seed
+        """The sensitivity matrix d log feature / d log parameter at the best check (central differences of the seed
         ensemble, common seeds; E_b by similarity) and the Laplace covariance of the fitted parameters from the
         judged targets: (next state, report dict)."""
         best = best_check(state.checks)
         names = [n for n in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
                  if n in self.options.fit and (n != "weibull_modulus" or final.setup.model.spec.disorder)]
-        perturbed, curves = {}, {}
+        # central differences (the checks at e^+h and e^-h, the same seeds): the seed-mean response bends with the
+        # thresholds, so a forward difference is biased (measured, 8 seeds: d log UCS / d log theta_th bias -0.138,
+        # rms error 0.30, against -0.002 and 0.17 central; calibrate.sensitivity); one more check per threshold
+        perturbed, lower, curves = {}, {}, {}
         for n in names:
             if n == "youngs_modulus":
                 continue
-            v = dict(best["values"])
-            v[n] = float(np.clip(v[n] * math.exp(sens.STEP), *BOUNDS[n]))
-            res = self.hard_run(v, best["speed_factor"])
-            n_new = 1 + self._count_tension(v)
-            state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
-            perturbed[n], curves[n] = res.summary, res.curve
-            self.log(f"sensitivity: {n} x{math.exp(sens.STEP):.3f}: E = {self.achieved(res.summary, 'young_gpa'):.2f} GPa, "
-                     f"UCS = {res.summary['ucs_mpa']:.1f} MPa")
-        S = sens.sensitivity(final.summary, perturbed, names, self.young_key)
+            for sign, into in ((1.0, perturbed), (-1.0, lower)):
+                v = dict(best["values"])
+                v[n] = float(np.clip(v[n] * math.exp(sign * sens.STEP), *BOUNDS[n]))
+                res = self.hard_run(v, best["speed_factor"])
+                n_new = 1 + self._count_tension(v)
+                state = state._replace(simulations=state.simulations + n_new,
+                                       forward_equivalents=state.forward_equivalents + n_new)
+                into[n] = res.summary
+                curves[(n, sign)] = res.curve
+                self.log(f"sensitivity: {n} x{math.exp(sign * sens.STEP):.3f}: E = "
+                         f"{self.achieved(res.summary, 'young_gpa'):.2f} GPa, UCS = {res.summary['ucs_mpa']:.1f} MPa")
+        S = sens.sensitivity(final.summary, perturbed, names, self.young_key, lower=lower)
         keys = [k for k in self._judged(state.reachable) if k in sens.ROW]
         rows = [sens.ROW[k] for k in keys]
         lap = sens.laplace(S, rows, names, self.noise(final.summary, keys))
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
                                  f"not identifiable by the targets {', '.join(keys)} (sd of its log {lap['sigma_log'][n]:.2f})"))
-        self._band = predicted_band(final.curve, curves, names, np.asarray(lap["covariance"]), sens.STEP,
-                                    self.base_config["loading"]["strain_measure"])
+        self._band = predicted_band(final.curve, {n: curves[(n, 1.0)] for n in perturbed}, names,
+                                    np.asarray(lap["covariance"]), sens.STEP, self.base_config["loading"]["strain_measure"],
+                                    lower={n: curves[(n, -1.0)] for n in lower})
         peak = int(np.argmax(self._band["stress"])) if len(self._band["stress"]) else None
         report = {"features": list(sens.FEATURES), "parameters": names, "matrix": S.tolist(), "log_step": sens.STEP,
+                  "scheme": "central differences (+-log_step, the same seeds); E_b by similarity",
                   "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
                   "targets": keys, "seeds": list(final.summary.get("seeds", [])), **lap,
                   "units": "matrix: d log(feature) / d log(parameter); sigma_log: standard deviation of the log "
@@ -1367,6 +1380,12 @@ class Fitter:
             sd = np.asarray(c["axial_stress_sd_MPa"])[pre]
             ax[0].fill_between(x[pre], sig[pre] - sd, sig[pre] + sd,
                                color=line.get_color(), alpha=0.25, lw=0, label="± 1 standard deviation over the seeds")
+        s = final.summary
+        if math.isfinite(s.get("ucs_mpa", math.nan)) and math.isfinite(s.get("peak_strain", math.nan)):
+            sp = s.get("seed_spread", {})
+            ax[0].errorbar([s["peak_strain"] * 100], [s["ucs_mpa"]], xerr=[sp.get("peak_strain", 0.0) * 100],
+                           yerr=[sp.get("ucs_mpa", 0.0)], fmt="o", ms=4, capsize=3, color=line.get_color(),
+                           label=f"the seeds' peaks: mean ± sd (UCS {s['ucs_mpa']:.1f} MPa; the mean curve peaks lower)")
         band = getattr(self, "_band", None)
         if band is not None and len(band["stress"]):
             k = int(np.argmax(band["stress"])) + 1

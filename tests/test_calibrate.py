@@ -453,11 +453,12 @@ def test_a_bts_target_is_met_by_the_strain_threshold(specimen, tmp_path):
     expect = 8.0 * e_factor * (params["strain_threshold"]["value"] / s0) ** 0.8
     assert m["bts_mpa"]["achieved"] == pytest.approx(expect, rel=1e-9)
     # every Brazilian point is run once (the records replay it), and there are as many as the tension stage's
-    # secant steps plus the uncertainty stage's two perturbed points (the final UCS check reuses the stage's last)
+    # secant steps plus the uncertainty stage's four perturbed points (central differences, e^+-h per threshold;
+    # the final UCS check reuses the stage's last)
     with open(tmp_path / "fit_runs.json") as fh:
         points = [k for k in json.load(fh) if json.loads(k)[0] == "tension"]
     assert f._tension.calls == len(points)
-    assert 3 <= len(points) <= f.options.tension_runs + 2
+    assert 3 <= len(points) <= f.options.tension_runs + 4
     assert all(params[n]["identifiable"] for n in ("youngs_modulus", "strain_threshold", "angle_threshold"))
 
 
