@@ -332,7 +332,7 @@ def build_parser() -> argparse.ArgumentParser:
             "to the charged wall, non-reflecting (or fixed, or free) sides and bottom, a free top, gravity. Writes "
             "DIR/summary.json, fragments.csv (per output time: mass kg, equivalent diameter mm, centroid m, velocity "
             "m/s, layer), broken.csv, section.png, broken.png, run.h5 and run.xdmf. With no options: a 0.6 m block "
-            "of about 9,000 spheres to 20 ms (see docs/blast.md for its cost on 2 cores)."
+            "of about 4,800 spheres to 20 ms (about 5 minutes on 2 cores, docs/blast.md)."
         ),
     )
     bl.add_argument("--config", help="blast config (TOML); every key optional, see docs/blast.md")

@@ -1384,7 +1384,7 @@ class Fitter:
         if math.isfinite(s.get("ucs_mpa", math.nan)) and math.isfinite(s.get("peak_strain", math.nan)):
             sp = s.get("seed_spread", {})
             ax[0].errorbar([s["peak_strain"] * 100], [s["ucs_mpa"]], xerr=[sp.get("peak_strain", 0.0) * 100],
-                           yerr=[sp.get("ucs_mpa", 0.0)], fmt="o", ms=4, capsize=3, color=line.get_color(),
+                           yerr=[sp.get("ucs_mpa", 0.0)], fmt="o", ms=4, capsize=3, color=line.get_color(), zorder=5,
                            label=f"the seeds' peaks: mean ± sd (UCS {s['ucs_mpa']:.1f} MPa; the mean curve peaks lower)")
         band = getattr(self, "_band", None)
         if band is not None and len(band["stress"]):
