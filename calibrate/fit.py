@@ -1342,7 +1342,9 @@ class Fitter:
         cfg = config_of(final.setup)  # the parameters, platen speed and time step of the final run, written out
         radii = np.asarray(final.setup.model.topology.radius, np.float64)
         # the particle size these parameters hold for: bpmjax ucs warns on a specimen of another size
-        cfg.sections["calibration"] = {"mean_radius_m": float(np.mean(radii)), "n_spheres": int(len(radii))}
+        # and the specimen size (UCS moves with it at a few spheres across: bench_resolution)
+        cfg.sections["calibration"] = {"mean_radius_m": float(np.mean(radii)), "n_spheres": int(len(radii)),
+                                       "diameter_m": float(final.setup.diameter), "height_m": float(final.setup.height)}
         spec_path = os.path.join(out_dir, "specimen.h5")
         if self.specimen is not None:
             write_specimen(spec_path, self.specimen)

@@ -407,6 +407,17 @@ def test_an_interrupted_fit_resumes_to_the_same_result(specimen, tmp_path):
                            layer=specimen.layer, beam_pairs=specimen.beam_pairs)
     message = resolution_warning(cal, finer)
     assert message is not None and "calibrate at this particle size" in message
+    # and the specimen size: the same spheres in a specimen 1.5x as large (positions stretched about the centre)
+    from bpmjax.scenes.ucs import specimen_size
+
+    d, h = specimen_size(specimen)
+    assert cal["calibration"]["diameter_m"] == pytest.approx(d, rel=1e-12)
+    assert cal["calibration"]["height_m"] == pytest.approx(h, rel=1e-12)
+    mid = 0.5 * (specimen.positions.min(0) + specimen.positions.max(0))
+    larger = type(specimen)(positions=mid + 1.5 * (specimen.positions - mid), radii=specimen.radii,
+                            layer=specimen.layer, beam_pairs=specimen.beam_pairs)
+    message = resolution_warning(cal, larger)
+    assert message is not None and "calibrate on this specimen" in message and "mm x" in message
 
     def strict(token):  # NaN / Infinity are not JSON
         raise AssertionError(f"summary.json holds {token}")

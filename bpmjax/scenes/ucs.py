@@ -132,7 +132,8 @@ UCS_SCHEMA = {
     "damping": {"local": ("local_damping", 0.0), "viscous": ("nonnegative", 8.0e4)},
     # the particle size a calibrated parameter set was fitted at (bpmjax-calibrate fit writes it into
     # calibrated.toml): a specimen of another size gets a warning (resolution_warning)
-    "calibration": {"mean_radius_m": ("positive", None), "n_spheres": ("count", None)},
+    "calibration": {"mean_radius_m": ("positive", None), "n_spheres": ("count", None),
+                    "diameter_m": ("positive", None), "height_m": ("positive", None)},
 }
 # bonded-particle parameters belong to the particle size they were fitted at; a specimen whose mean radius
 # differs from it by more than this fraction is warned about
@@ -356,21 +357,39 @@ def build_ucs(cfg: UCSConfig, specimen=None, specimen_path: str | None = None, p
     return setup
 
 
+def specimen_size(specimen) -> tuple[float, float]:
+    """(diameter, height) of a cylindrical specimen in m, as the UCS plan measures them (axis along z)."""
+    x = np.asarray(specimen.positions, np.float64)
+    r = np.asarray(specimen.radii, np.float64)
+    center = 0.5 * (x[:, :2].min(0) + x[:, :2].max(0))
+    rho = np.linalg.norm(x[:, :2] - center, axis=1)
+    return 2.0 * float(np.max(rho + r)), float(np.max(x[:, 2] + r) - np.min(x[:, 2] - r))
+
+
 def resolution_warning(cfg: UCSConfig, specimen) -> str | None:
     """Why ``cfg``'s calibrated parameters may not hold on ``specimen`` (its mean sphere radius is not the one
-    they were fitted at, ``[calibration] mean_radius_m``, within RESOLUTION_TOLERANCE), or None."""
+    they were fitted at, ``[calibration] mean_radius_m``, or its diameter or height not the fitted specimen's,
+    ``diameter_m`` / ``height_m``, within RESOLUTION_TOLERANCE), or None."""
     cal = cfg.sections.get("calibration") or {}
+    where = cfg.path or "the config"
     fitted = cal.get("mean_radius_m")
-    if fitted is None:
-        return None
-    radius = float(np.mean(np.asarray(specimen.radii, np.float64)))
-    if abs(radius / fitted - 1.0) <= RESOLUTION_TOLERANCE:
-        return None
-    n = cal.get("n_spheres")
-    return (f"{cfg.path or 'the config'}: these beam parameters were calibrated on spheres of mean radius "
-            f"{fitted * 1e3:.3g} mm{f' ({n} spheres)' if n else ''}; this specimen's is {radius * 1e3:.3g} mm "
-            f"({len(specimen.radii)} spheres). Bonded-particle parameters do not carry across particle sizes (UCS and "
-            f"E move with it), so this test need not match the lab: calibrate at this particle size")
+    if fitted is not None:
+        radius = float(np.mean(np.asarray(specimen.radii, np.float64)))
+        if abs(radius / fitted - 1.0) > RESOLUTION_TOLERANCE:
+            n = cal.get("n_spheres")
+            return (f"{where}: these beam parameters were calibrated on spheres of mean radius "
+                    f"{fitted * 1e3:.3g} mm{f' ({n} spheres)' if n else ''}; this specimen's is {radius * 1e3:.3g} mm "
+                    f"({len(specimen.radii)} spheres). Bonded-particle parameters do not carry across particle sizes "
+                    f"(UCS and E move with it), so this test need not match the lab: calibrate at this particle size")
+    d_fit, h_fit = cal.get("diameter_m"), cal.get("height_m")
+    if d_fit is not None and h_fit is not None:
+        d, h = specimen_size(specimen)
+        if abs(d / d_fit - 1.0) > RESOLUTION_TOLERANCE or abs(h / h_fit - 1.0) > RESOLUTION_TOLERANCE:
+            return (f"{where}: these beam parameters were calibrated on a {d_fit * 1e3:.3g} mm x {h_fit * 1e3:.3g} mm "
+                    f"specimen; this one is {d * 1e3:.3g} mm x {h * 1e3:.3g} mm. At a few spheres across, UCS depends "
+                    f"on the specimen's size (measured: +70 % on a 1.5x larger specimen with the same spheres, "
+                    f"docs/benchmarks.md), so this test need not match the lab: calibrate on this specimen")
+    return None
 
 
 def replace_config(cfg: UCSConfig, replace: dict) -> UCSConfig:
