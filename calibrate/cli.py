@@ -46,13 +46,18 @@ def _cmd_fit(args) -> int:
     from .fit import FitOptions, Fitter
 
     cfg = load_config(args.config or DEFAULT_CONFIG)
-    curve = tg.read_lab_curve(args.curve) if args.curve else None
+    curves = [tg.read_lab_curve(c) for c in args.curve or ()]
+    joint = None
+    if len(curves) > 1:  # one rock, several specimens: fitted jointly (their mean curve; their scatter as spread)
+        curve, joint = tg.joint_curves(curves)
+    else:
+        curve = curves[0] if curves else None
     if args.targets:
         targets = targets_arg(args.targets)
     elif args.rock or not curve:
         targets = tg.rock_targets(args.rock or DEFAULT_ROCK)
     else:
-        targets = tg.targets_from_curve(curve)
+        targets = joint or tg.targets_from_curve(curve)
     for w in getattr(curve, "warnings", ()) or ():
         print(f"bpmjax-calibrate: warning: {w}", file=sys.stderr)
     for w in getattr(targets, "warnings", ()) or ():
@@ -182,7 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
             "fractions in the files (percent in the plots)."
         ),
     )
-    f.add_argument("--curve", help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent)")
+    f.add_argument("--curve", action="append",
+                   help="lab stress-strain curve (CSV, stress in MPa, strain as a fraction or *_percent); give it "
+                        "once per specimen (--curve a.csv --curve b.csv ...) to fit them jointly: the targets are the "
+                        "means of the curves' E, nu, UCS and peak strain, their standard deviation the lab scatter "
+                        "in the parameters' uncertainty, and the curve term the mean curve")
     f.add_argument("--targets", help="summary targets: a TOML file ([targets] young_gpa / poisson / ucs_mpa / peak_strain / "
                    "bts_mpa / crack_initiation_ratio) or KEY=VALUE pairs, e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "

@@ -61,7 +61,8 @@ from bpmjax.core.errors import MAX_REALLOCATIONS, Error, InputError, SimulationE
 from bpmjax.io.config import SceneError, read_toml, validate_section
 from bpmjax.io.plots import save_figure, subplots
 from bpmjax.scenes.metrics import labelled
-from bpmjax.scenes.ucs import CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, stop_index, summarize
+from bpmjax.scenes.ucs import (CURVE_COLUMNS, build_ucs, config_toml, load_config, load_specimen, metric_strain,
+                               stop_index, summarize)
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import soft_metrics
 
@@ -282,9 +283,8 @@ class Sweeper:
 
         def run(v):
             out = prob.curve(v)
-            strain = out["axial_strain"] if prob.setup.config["loading"]["strain_measure"] == "platen" else \
-                out["gauge_axial_strain"]  # the strain the metrics are taken on, as the UCS scene's summary
-            m = soft_metrics(strain, out["axial_stress_MPa"], out["lateral_strain"])
+            # on the strain the UCS scene's summary takes its metrics on ([loading] strain_measure)
+            m = soft_metrics(metric_strain(prob.setup.config, out), out["axial_stress_MPa"], out["lateral_strain"])
             # soft_metrics names the tangent modulus "young"
             soft = labelled({"ucs": m["ucs"], "young_tangent": m["young"], "poisson": m["poisson"],
                              "peak_strain": m["peak_strain"]})

@@ -54,6 +54,7 @@ __all__ = [
     "summary_from_metrics",
     "crack_initiation_ratio_of",
     "common_strain_grid",
+    "joint_curves",
     "resample",
     "METRICS",
     "UNITS",
@@ -752,6 +753,41 @@ def targets_from_curve(curve: LabCurve, *, young_kind: str = "tangent", toleranc
     return SummaryTargets(**values, weight=dict.fromkeys(values, weight), tolerance=dict.fromkeys(values, tolerance),
                           source=f"{src} (metrics by bpmjax.metrics.ucs_metrics, E {young_kind} at 50 % of peak)",
                           young_kind=young_kind, warnings=tuple(warnings))
+
+
+def joint_curves(curves, *, young_kind: str = "tangent", tolerance: float = DEFAULT_TOLERANCE,
+                 weight: float = DEFAULT_WEIGHT, n: int = 100) -> tuple[LabCurve, SummaryTargets]:
+    """Several lab curves of one rock (one per specimen) fitted jointly: (their mean curve, targets).
+
+    The targets are the means over the curves of each curve's metric (``targets_from_curve``: E, UCS, peak
+    strain, and nu where every curve has lateral strain), with ``spread`` = their standard deviation over the
+    curves (ddof 1): the lab scatter the fit's Laplace covariance adds to the seed covariance.  The mean curve is
+    the mean stress (and lateral strain) of the curves resampled on ``n`` strains from 0 to the smallest last
+    strain of them, for the fit's curve term and plot."""
+    curves = list(curves)
+    if len(curves) < 2:
+        raise TargetError(f"joint_curves: give at least two curves (got {len(curves)}); one curve is fitted as itself")
+    each = [targets_from_curve(c, young_kind=young_kind, tolerance=tolerance, weight=weight) for c in curves]
+    keys = [k for k in ("young_gpa", "poisson", "ucs_mpa", "peak_strain") if all(getattr(t, k) is not None for t in each)]
+    values = {k: float(np.mean([getattr(t, k) for t in each])) for k in keys}
+    spread = {k: float(np.std([getattr(t, k) for t in each], ddof=1)) for k in keys}
+    start = max(max(0.0, float(c.axial_strain[0])) for c in curves)
+    end = min(float(c.axial_strain[-1]) for c in curves)
+    if not end > start:
+        raise TargetError(f"joint_curves: the curves share no strain range ({start:g} to {end:g})")
+    grid = np.linspace(start, end, int(n))
+    res = [resample(c, grid) for c in curves]
+    lateral = None
+    if all(r.lateral_strain is not None for r in res):
+        lateral = np.mean([r.lateral_strain for r in res], axis=0)
+    names = ", ".join(c.source or f"curve {i + 1}" for i, c in enumerate(curves))
+    mean = LabCurve(axial_strain=grid, axial_stress_mpa=np.mean([r.axial_stress_mpa for r in res], axis=0),
+                    lateral_strain=lateral, source=f"mean of {len(curves)} curves ({names})",
+                    warnings=tuple(w for t in each for w in t.warnings))
+    targets = SummaryTargets(**values, weight=dict.fromkeys(values, weight), tolerance=dict.fromkeys(values, tolerance),
+                             spread=spread, young_kind=young_kind, warnings=mean.warnings,
+                             source=f"means over {len(curves)} curves ({names}); spread: their sd (ddof 1)")
+    return mean, targets
 
 
 def common_strain_grid(curve: LabCurve, n: int = 50, past_peak: float = 1.3) -> np.ndarray:

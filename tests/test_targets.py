@@ -566,3 +566,40 @@ def test_the_targets_option_reads_a_string_or_a_file(tmp_path):
     text = " ".join(sub.format_help().split())
     assert "crack_initiation_ratio" in next(a.help for a in sub._actions if a.dest == "targets")
     assert "crack_initiation_ratio=0.45" in text.replace(" ", "")
+
+
+def test_joint_curves_give_the_means_their_scatter_and_the_mean_curve():
+    """Two specimens: the synthetic curve (E 50 GPa, UCS 200 MPa, nu 0.22) and the same at 1.2x the stress with
+    nu 0.26: targets are the means (55 GPa, 220 MPa, 0.24, peak strain 0.004), spread their sd over the two (ddof 1:
+    |a - b| / sqrt 2), and the mean curve 1.1x the first on the shared strains."""
+    from calibrate.targets import joint_curves
+
+    eps, sig, lat = synthetic()
+    a = LabCurve(eps, sig, lat, "a.csv")
+    b = LabCurve(eps, 1.2 * sig, -0.26 * eps, "b.csv")
+    mean, t = joint_curves([a, b])
+    assert t.young_gpa == pytest.approx(1.1 * E0 / 1e3, rel=1e-12)
+    assert t.ucs_mpa == pytest.approx(1.1 * E0 * EPS_PEAK, rel=1e-12)
+    assert t.poisson == pytest.approx(0.5 * (NU0 + 0.26), rel=1e-12)
+    assert t.peak_strain == pytest.approx(EPS_PEAK, rel=1e-12)
+    assert t.spread["young_gpa"] == pytest.approx(0.2 * E0 / 1e3 / np.sqrt(2.0), rel=1e-12)
+    assert t.spread["ucs_mpa"] == pytest.approx(0.2 * E0 * EPS_PEAK / np.sqrt(2.0), rel=1e-12)
+    assert t.spread["poisson"] == pytest.approx((0.26 - NU0) / np.sqrt(2.0), rel=1e-12)
+    assert t.spread["peak_strain"] == pytest.approx(0.0, abs=1e-15)
+    np.testing.assert_allclose(mean.axial_stress_mpa, 1.1 * np.interp(mean.axial_strain, eps, sig), rtol=1e-12)
+    np.testing.assert_allclose(mean.lateral_strain, -0.5 * (NU0 + 0.26) * mean.axial_strain, rtol=1e-12, atol=1e-18)
+    assert mean.axial_strain[0] == 0.0 and mean.axial_strain[-1] == pytest.approx(eps[-1])
+    assert "a.csv" in mean.source and "b.csv" in mean.source
+    # without lateral strain on one specimen, nu is no target; one curve alone is not a joint fit
+    _, t2 = joint_curves([a, LabCurve(eps, 1.2 * sig, None, "b.csv")])
+    assert t2.poisson is None and "poisson" not in t2.spread
+    with pytest.raises(TargetError, match="at least two"):
+        joint_curves([a])
+
+
+def test_the_fit_command_takes_several_curves():
+    from calibrate.cli import build_parser
+
+    args = build_parser().parse_args(["fit", "--curve", "a.csv", "--curve", "b.csv", "--out", "x"])
+    assert args.curve == ["a.csv", "b.csv"]
+    assert "jointly" in build_parser()._subparsers._group_actions[0].choices["fit"].format_help()
