@@ -1404,7 +1404,7 @@ class Fitter:
             ax[0].plot(e * 100, t.young_gpa * 1e3 * e, ":", color="C2", label=f"target E {t.young_gpa:g} GPa ({t.young_kind})")
         ax[0].set_xlabel("gauge axial strain, central half (%)" if gauge else "axial strain, platen travel (%)")
         ax[0].set_ylabel("axial stress (MPa)")
-        ax[0].legend(fontsize=8)
+        ax[0].legend(fontsize=8, loc="lower right")  # the curves rise from the lower left
         # every hard check: each judged target's error in units of its tolerance (the band is +-1)
         judged = [k for k in METRICS if getattr(t, k) is not None]
         xs = np.arange(1, len(checks) + 1)
