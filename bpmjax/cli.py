@@ -277,7 +277,9 @@ def build_parser() -> argparse.ArgumentParser:
             "Uniaxial compression (UCS) test: the specimen between two rigid platens, the top one driven down at "
             "[platens] speed (m/s), run until the stress falls below [loading] stop_fraction x peak or the strain "
             "reaches [loading] strain_limit. Writes DIR/curve.csv (stress in MPa, strains as fractions), "
-            "summary.json (UCS in MPa, E in GPa, Poisson's ratio, quasi-static error), curve.png, cracks.png, "
+            "summary.json (UCS in MPa, E in GPa, Poisson's ratio, quasi-static error; E, Poisson's ratio and peak "
+            "strain on a gauge over the specimen's central half, as lab strain gauges, unless [loading] "
+            "strain_measure = \"platen\"; the platen figures beside them), curve.png, cracks.png, "
             "run.h5 and run.xdmf. With no options: the shipped default (979 spheres, 20 mm x 40 mm, about 2 minutes on 2 CPU cores)."
         ),
     )
