@@ -50,3 +50,17 @@ def test_monotone_curve_and_seating_noise():
     dip[40:45] *= 0.5
     assert first_branch_end(dip, broken=np.zeros_like(dip)) == len(dip) - 1
     assert first_branch_end(dip) == 40
+
+
+def test_crack_initiation_of_a_specimen_that_fails_at_its_first_crack():
+    """Linear to the peak with no beam broken, the beams breaking on the drop after it: crack initiation is the UCS;
+    with beams broken before the peak it is the stress where 2 % of the peak's count is reached; with none broken,
+    undefined."""
+    eps = np.linspace(0.0, 2e-3, 41)
+    sig = np.concatenate([E1 * eps[:31], E1 * eps[30] * np.linspace(0.9, 0.3, 10)])  # peak at index 30
+    brittle = np.concatenate([np.zeros(31), np.linspace(5, 50, 10)])
+    assert ucs_metrics(eps, sig, None, brittle)["crack_initiation_stress"] == pytest.approx(sig[30])
+    # 1, 10.9, 20.8, ... 100 broken from index 20 to the peak: 2 % of 100 is first reached at index 21 (10.9)
+    gradual = np.concatenate([np.zeros(20), np.linspace(1, 100, 11), np.full(10, 150.0)])
+    assert ucs_metrics(eps, sig, None, gradual)["crack_initiation_stress"] == pytest.approx(sig[21])
+    assert np.isnan(ucs_metrics(eps, sig, None, np.zeros(41))["crack_initiation_stress"])

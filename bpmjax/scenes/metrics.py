@@ -18,7 +18,10 @@ specimen has negative lateral strain) and broken-beam counts.
 * E secant: sigma_50 / eps_50, eps_50 interpolated at the first crossing of 50 %.
 * Poisson's ratio: -(d eps_lat / d eps_ax) over the same window.
 * Crack-initiation stress: the stress at which the broken-beam count first
-  exceeds 2 % of its value at the peak (breakage starts to accelerate there).
+  exceeds 2 % of its value at the peak (breakage starts to accelerate there); the UCS
+  itself when no beam has broken by the peak but some break after it (a specimen that fails
+  at its first crack: measured on one seed of eight at the main job's point); NaN when none
+  breaks.
 """
 from __future__ import annotations
 
@@ -124,4 +127,6 @@ def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None, ga
         if b[k] > 0:
             c = int(np.argmax(b >= CI_FRACTION * b[k]))
             out["crack_initiation_stress"] = float(sig[c])
+        elif np.nanmax(b) > 0:  # the first beams break after the peak: cracking starts at failure (sigma_ci = UCS)
+            out["crack_initiation_stress"] = ucs
     return out
