@@ -70,13 +70,14 @@ from bpmjax.io.jsonfile import write_json
 from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import write_specimen
 from bpmjax.scenes.metrics import ucs_metrics
-from bpmjax.scenes.ucs import QS_WARN, build_ucs, candidate_params, config_of, config_toml, load_config, replace_config, run_ucs
+from bpmjax.scenes.ucs import (QS_WARN, STRAIN_COLUMN, build_ucs, candidate_params, config_of, config_toml, load_config,
+                               metric_strain, replace_config, run_ucs)
 
 from . import sensitivity as sens
 from .ensemble import SeedEnsemble
 from .tension import TensionCheck
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
-from .targets import TargetError, crack_initiation_ratio_of
+from .targets import TargetError, crack_initiation_ratio_of, seed_crack_initiation_ratios
 
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio")
 NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
@@ -258,7 +259,7 @@ def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, 
             g.append((np.asarray(perturbed[k]["axial_stress_MPa"], float)[:n] - stress[:n]) / step)
     g = np.stack(g, axis=1) if g else np.zeros((n, 0))
     var = np.einsum("ip,pq,iq->i", g, covariance, g) if g.shape[1] else np.zeros(n)
-    strain = np.asarray(curve["gauge_axial_strain" if strain_measure == "gauge" else "axial_strain"], float)[:n]
+    strain = np.asarray(curve[STRAIN_COLUMN[strain_measure]], float)[:n]
     return {"strain": strain, "stress": stress[:n], "sd": np.sqrt(np.maximum(var, 0.0))}
 
 
@@ -606,16 +607,6 @@ class Fitter:
         if key == "crack_initiation_ratio":
             return crack_initiation_ratio_of(summary)
         return float(summary.get(self.young_key if key == "young_gpa" else key, math.nan))
-
-    @staticmethod
-    def seed_ratios(summary: dict) -> np.ndarray | None:
-        """Each seed's crack_initiation_mpa / ucs_mpa (NaN where its UCS is not positive) of a seed ensemble's
-        ``summary`` (``seed_metrics``), or None for one run."""
-        sm = summary.get("seed_metrics") or {}
-        if "crack_initiation_mpa" not in sm or "ucs_mpa" not in sm:
-            return None
-        ci, ucs = np.asarray(sm["crack_initiation_mpa"], float), np.asarray(sm["ucs_mpa"], float)
-        return np.where(ucs > 0, ci / np.where(ucs > 0, ucs, 1.0), np.nan)
 
     def _platen_end(self, state: FitState) -> float:
         """The platen strain a gradient-stage run goes to: ``past_peak`` x the peak target, which is a strain of
@@ -1253,7 +1244,7 @@ class Fitter:
                 entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
             spread = s.get("seed_spread", {}).get(self.young_key if key == "young_gpa" else key)
             if key == "crack_initiation_ratio":  # the spread of each seed's ratio (ddof 1, as the others')
-                per = self.seed_ratios(s)
+                per = seed_crack_initiation_ratios(s)
                 spread = None if per is None else (float(np.std(per, ddof=1)) if len(per) > 1 else 0.0)
             if spread is not None:  # achieved is the mean over the seeds; how far the seeds scatter about it
                 entry["seed_spread"] = spread
@@ -1372,8 +1363,8 @@ class Fitter:
         best = best_check(checks)
         seeds = final.summary.get("seeds", [])
         what = f"mean of {len(seeds)} seeds" if len(seeds) > 1 else "one seed"
-        gauge = self.base_config["loading"]["strain_measure"] == "gauge" and "gauge_axial_strain" in c
-        x = np.asarray(c["gauge_axial_strain" if gauge else "axial_strain"]) * 100
+        gauge = self.base_config["loading"]["strain_measure"] == "gauge"
+        x = np.asarray(metric_strain(self.base_config, c)) * 100
         sig = np.asarray(c["axial_stress_MPa"])
         pre = slice(0, int(np.argmax(sig)) + 1 if len(sig) else 0)  # after the peak the gauge unloads: drawn thin
         line, = ax[0].plot(x[pre], sig[pre], label=f"simulated, {what}: best check ({best['source']})")

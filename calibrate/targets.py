@@ -53,6 +53,7 @@ __all__ = [
     "targets_from_curve",
     "summary_from_metrics",
     "crack_initiation_ratio_of",
+    "seed_crack_initiation_ratios",
     "common_strain_grid",
     "joint_curves",
     "resample",
@@ -696,14 +697,23 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
 # curves as targets
 
 
+def seed_crack_initiation_ratios(summary: Mapping) -> np.ndarray | None:
+    """Each seed's ``crack_initiation_mpa / ucs_mpa`` (NaN where its UCS is not positive) of a seed ensemble's
+    ``summary`` (its ``seed_metrics``), or None for one run."""
+    sm = summary.get("seed_metrics") or {}
+    if "crack_initiation_mpa" not in sm or "ucs_mpa" not in sm:
+        return None
+    ci, ucs = np.asarray(sm["crack_initiation_mpa"], float), np.asarray(sm["ucs_mpa"], float)
+    return np.where(ucs > 0, ci / np.where(ucs > 0, ucs, 1.0), np.nan)
+
+
 def crack_initiation_ratio_of(summary: Mapping) -> float:
     """sigma_ci / UCS of a UCS summary (``bpmjax ucs`` summary.json, or a seed ensemble's): the mean over the seeds of
     each seed's ``crack_initiation_mpa / ucs_mpa`` where the summary has ``seed_metrics`` with both, else its own
     ``crack_initiation_mpa / ucs_mpa``; NaN where a figure is missing or a UCS is not positive."""
-    sm = summary.get("seed_metrics") or {}
-    if "crack_initiation_mpa" in sm and "ucs_mpa" in sm:
-        ci, ucs = np.asarray(sm["crack_initiation_mpa"], float), np.asarray(sm["ucs_mpa"], float)
-        return float(np.mean(np.where(ucs > 0, ci / np.where(ucs > 0, ucs, 1.0), np.nan)))
+    per = seed_crack_initiation_ratios(summary)
+    if per is not None:
+        return float(np.mean(per))
     ci, ucs = summary.get("crack_initiation_mpa"), summary.get("ucs_mpa")
     if ci is None or ucs is None or not float(ucs) > 0:
         return math.nan

@@ -143,13 +143,7 @@ PAPER_PRESET = {
     "specimen": {"size": [2.0, 2.0, 1.8], "r_min": 0.011, "r_max": 0.016},
     "borehole": {"radius": 0.05, "charge_length": 0.8, "stemming": 0.4},
 }
-PAPER_LAYERS = [
-    {"name": "weathered", "thickness": 0.6, "youngs_modulus": 4.4e12, "strain_threshold": 4.1e-3,
-     "angle_threshold": 2.0e-2, "density": 2550.0},
-    {"name": "granite", "thickness": 0.6},
-    {"name": "gneiss", "thickness": 0.6, "youngs_modulus": 9.5e12, "strain_threshold": 8.2e-3,
-     "angle_threshold": 4.1e-2, "density": 2750.0},
-]
+PAPER_LAYERS = [dict(layer, thickness=0.6) for layer in DEFAULT_LAYERS]  # the default's layers, 3x as thick
 
 OUTPUTS = ("summary.json", "fragments.csv", "broken.csv", "section.png", "broken.png", "run.h5", "run.xdmf")
 

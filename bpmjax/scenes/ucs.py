@@ -80,7 +80,9 @@ QS_WARN = 0.05
 #: the gauge's bands: centred at these fractions of H0, half-width GAUGE_BAND x H0 (the central half)
 GAUGE = (0.25, 0.75)
 GAUGE_BAND = 0.1
-STRAIN_MEASURES = ("gauge", "platen")
+#: ``[loading] strain_measure`` -> the curve column the metrics are taken on
+STRAIN_COLUMN = {"gauge": "gauge_axial_strain", "platen": "axial_strain"}
+STRAIN_MEASURES = tuple(STRAIN_COLUMN)
 STRAIN_MEASURE_TEXT = {
     "gauge": "E, Poisson's ratio and peak strain on the gauge axial strain (gauge_axial_strain: the central half's "
              "shortening, as strain gauges)",
@@ -538,7 +540,7 @@ def curve_columns(points: CurvePoint) -> dict:
 
 def metric_strain(config: UCSConfig, curve: dict):
     """The axial strain column the metrics are taken on (``[loading] strain_measure``) of ``curve``."""
-    return curve["gauge_axial_strain" if config["loading"]["strain_measure"] == "gauge" else "axial_strain"]
+    return curve[STRAIN_COLUMN[config["loading"]["strain_measure"]]]
 
 
 def record(setup: UCSSetup, params, n_points: int, curve_every: int | None = None):
@@ -605,9 +607,10 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
     sel = (mean > 0.1 * m["ucs"]) & (mean < 0.9 * m["ucs"]) & quiet
     qs = float(np.max(np.abs(top - bot)[sel] / mean[sel])) if np.any(sel) else float("nan")
     cfg = setup.config
-    other_strain = curve["axial_strain" if cfg["loading"]["strain_measure"] == "gauge" else "gauge_axial_strain"]
+    measure = cfg["loading"]["strain_measure"]
+    other_measure = next(k for k in STRAIN_COLUMN if k != measure)
     other = ucs_metrics(curve["axial_strain"], curve["axial_stress_MPa"], curve["lateral_strain"], curve["broken_beams"],
-                        gauge_strain=other_strain)
+                        gauge_strain=curve[STRAIN_COLUMN[other_measure]])
     return {
         **labelled(m),
         "n_particles": setup.model.spec.n_particles,
@@ -618,9 +621,9 @@ def summarize(setup: UCSSetup, curve: dict, steps: int, wall_seconds: float) -> 
         "wall_seconds": wall_seconds,
         "quasi_static_error": qs,
         "specimen": {"height_m": setup.height, "diameter_m": setup.diameter, "area_m2": setup.area},
-        "strain_measure": STRAIN_MEASURE_TEXT[cfg["loading"]["strain_measure"]],
+        "strain_measure": STRAIN_MEASURE_TEXT[measure],
         # the other measure's figures, to see the end layers' share of the platen travel
-        "platen_strain_metrics" if cfg["loading"]["strain_measure"] == "gauge" else "gauge_strain_metrics": {
+        f"{other_measure}_strain_metrics": {
             k: v for k, v in labelled(other).items() if k in ("young_gpa", "young_secant_gpa", "poisson", "peak_strain")},
         "parameters": {s: {k: v for k, v in vals.items()} for s, vals in cfg.sections.items()},
         "units": "stress MPa, moduli GPa, strains as fractions (compression positive, lateral negative when bulging)",
