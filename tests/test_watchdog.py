@@ -19,12 +19,15 @@ import sys, time
 import jax, jax.numpy as jnp
 from bpmjax.host.watchdog import Watchdog
 
-long = jax.jit(lambda x: jax.lax.fori_loop(0, 2_000_000_000, lambda i, a: a * 1.0000001 + 1e-9, x))
+x = jnp.ones(4)
+# compiled before "start": the signal must find the process inside the computation, not in XLA's compiler
+# (which takes many seconds on a loaded machine and made this test flaky there)
+long = jax.jit(lambda x: jax.lax.fori_loop(0, 2_000_000_000, lambda i, a: a * 1.0000001 + 1e-9, x)).lower(x).compile()
 with Watchdog("prog", kept="the records are kept in DIR", grace={grace}):
     try:
         print("start", flush=True)
         if sys.argv[1] == "xla":
-            long(jnp.ones(4)).block_until_ready()
+            long(x).block_until_ready()
         else:
             time.sleep(60)
     except KeyboardInterrupt:
