@@ -26,7 +26,27 @@ def machine_info() -> dict:
         "device": str(jax.devices()[0]),
         "python": platform.python_version(),
         "load_avg_1min": os.getloadavg()[0],
+        "load_avg_1_5_15min": list(os.getloadavg()),
     }
+
+
+def step_costs(seconds, steps: int, n_particles: int, n_beams: int) -> dict:
+    """Cost per step of a list of timed calls of ``steps`` steps each, in the two units the benchmarks report side
+    by side (issue #16 item 5): microseconds per particle-step and nanoseconds per beam-step (median, min, max
+    over the calls).  Beam densities differ between scenes (5-17 beams per particle), so neither unit alone
+    compares two benchmarks; ``ns_per_beam_step`` is None when there are no beams."""
+    import numpy as np
+
+    t = np.asarray(seconds, float) / steps
+    out = {}
+    for name, n, scale in (("us_per_particle_step", n_particles, 1e6), ("ns_per_beam_step", n_beams, 1e9)):
+        if n:
+            per = t / n * scale
+            out.update({f"{name}_median": float(np.median(per)), f"{name}_min": float(per.min()),
+                        f"{name}_max": float(per.max())})
+        else:
+            out.update({f"{name}_median": None, f"{name}_min": None, f"{name}_max": None})
+    return out
 
 
 def write_json(name: str, payload: dict, out_dir: str | None = None) -> str:

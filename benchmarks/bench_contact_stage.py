@@ -42,8 +42,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -57,6 +57,9 @@ from bpmjax.core import engine  # noqa: E402
 from bpmjax.packing.bonding import bond_pairs, coordination_number  # noqa: E402
 from bpmjax.core.build import build_model, make_params  # noqa: E402
 from bpmjax.contacts.stage import make_contact_params, make_wall_params  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _machine import machine_info  # noqa: E402  (one machine record for every benchmark, its loads included)
 
 SPACING = 1e-3  # m
 E_BEAM = 10e9  # Pa
@@ -164,6 +167,8 @@ class Case:
             "us_per_particle_step": statistics.median(per),
             "us_per_particle_step_min": min(per),
             "us_per_particle_step_max": max(per),
+            # the same calls per beam (issue #16 item 5: beam densities differ between benchmarks)
+            "ns_per_beam_step": 1e9 * statistics.median(self.samples) / (self.steps * self.n_beams),
             "call_s_median": statistics.median(self.samples),
             "broken_beams_end": float(np.asarray(meas.broken)[-1]),
         }
@@ -182,26 +187,6 @@ class Case:
         if self.case == "walls":
             row["wall_force_end_N"] = np.asarray(meas.wall_force)[-1, :, 2].tolist()
         return row
-
-
-def machine_info():
-    cpu = platform.processor() or "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu_model": cpu,
-        "cpu_cores": os.cpu_count(),
-        "jax_version": jax.__version__,
-        "jax_backend": jax.default_backend(),
-        "devices": [str(d) for d in jax.devices()],
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
 
 
 def _cpu_ms(fn, calls, repeats):
@@ -271,6 +256,8 @@ def compact_benchmark(n, steps, repeats, calls, out):
                        contact_stage_ms_min=stage_min, contact_stage_ms_median=stage_med,
                        wall_stage_ms_min=wall_min, wall_stage_ms_median=wall_med,
                        step_ms_min=step_min / steps, step_ms_median=step_med / steps,
+                       us_per_particle_step_min=1e3 * step_min / steps / len(r),
+                       ns_per_beam_step_min=1e6 * step_min / steps / max(len(pairs), 1),
                        steps_per_call=steps, stage_calls_per_repeat=calls, repeats=repeats,
                        wall_reaction_z_N=np.asarray(reaction)[:, 2].tolist(), error_bits=int(final.error) | int(err),
                        broken_beams_end=float(np.asarray(meas.broken)[-1]),

@@ -1,4 +1,5 @@
-"""Beams-only step: microseconds per particle-step and compile time, float32 and float64.
+"""Beams-only step: microseconds per particle-step, nanoseconds per beam-step and compile time, float32 and float64,
+with float32's error against float64 (positions and the driven face's force after the same steps at the same dt).
 
 A jittered simple-cubic block of n^3 bonded spheres (1 mm), undamped, no contacts,
 one fixed and one driven group (so groups are compiled in).  Each figure is the
@@ -16,7 +17,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _machine import machine_info, write_json  # noqa: E402
+from _machine import machine_info, step_costs, write_json  # noqa: E402
 
 
 def block(n, spacing=1e-3, jitter=0.05, seed=0):
@@ -30,7 +31,7 @@ def block(n, spacing=1e-3, jitter=0.05, seed=0):
     return x, r, bond_pairs(x, r, gap_tolerance=0.6)
 
 
-def measure(precision, n_side, steps, repeats):
+def measure(precision, n_side, steps, repeats, dt=None):
     import jax
     import jax.numpy as jnp
 
@@ -47,7 +48,8 @@ def measure(precision, n_side, steps, repeats):
     model = build_model(x, r, pairs, groups=groups, breakage="hard", precision=precision)
     params = make_params(model.spec, groups, dt=1.0)
     s0 = engine.init(model, params, x)
-    dt = 0.5 * critical_time_step(model, params, s0)["critical"]
+    if dt is None:
+        dt = 0.5 * critical_time_step(model, params, s0)["critical"]
     params = params._replace(dt=jnp.asarray(dt, model.spec.dtype))
     t0 = time.perf_counter()
     s, _ = engine.advance(model, params, s0, steps)
@@ -59,18 +61,17 @@ def measure(precision, n_side, steps, repeats):
         s, meas = engine.advance(model, params, s, steps)
         jax.block_until_ready(s.position)
         times.append(time.perf_counter() - t0)
-    per = np.array(times) / (steps * len(x)) * 1e6
-    return {
+    row = {
         "precision": precision,
         "particles": len(x),
         "beams": len(pairs),
         "steps_per_repeat": steps,
-        "us_per_particle_step_median": float(np.median(per)),
-        "us_per_particle_step_min": float(per.min()),
-        "us_per_particle_step_max": float(per.max()),
+        **step_costs(times, steps, len(x), len(pairs)),
         "compile_seconds": first - float(np.median(times)),
         "dt_s": dt,
+        "top_force_n": float(np.asarray(meas.group_force)[-1, 1, 2]),
     }
+    return row, np.asarray(s.position, np.float64)
 
 
 def main(argv=None):
@@ -85,14 +86,26 @@ def main(argv=None):
 
     jax.config.update("jax_enable_x64", True)
     side, steps, repeats = (6, 20, 2) if args.tiny else (args.side, args.steps, args.repeats)
-    rows = [measure(p, side, steps, repeats) for p in ("float32", "float64")]
-    print(f"{'precision':>9} {'particles':>9} {'beams':>7} {'us/particle-step (median [min-max])':>38} {'compile s':>9}")
+    r64, x64 = measure("float64", side, steps, repeats)
+    r32, x32 = measure("float32", side, steps, repeats, dt=r64["dt_s"])  # the same step, for the error figure
+    rows = [r32, r64]
+    # the error figure beside the speed: both precisions ran the same steps from the same state, so the float32
+    # run's distance from the float64 one after (1 + repeats) x steps steps, relative to the float64 run's RMS
+    # displacement from the start, and its top-platen force relative to float64's
+    x0, _, _ = block(side)
+    disp = float(np.sqrt(np.mean(np.sum((x64 - x0) ** 2, axis=1))))
+    r32["position_error_vs_float64"] = float(np.sqrt(np.mean(np.sum((x32 - x64) ** 2, axis=1)))) / disp
+    r32["top_force_error_vs_float64"] = r32["top_force_n"] / r64["top_force_n"] - 1.0
+    print(f"{'precision':>9} {'particles':>9} {'beams':>7} {'us/particle-step (median [min-max])':>38} "
+          f"{'ns/beam-step':>12} {'compile s':>9}")
     for r in rows:
         print(
             f"{r['precision']:>9} {r['particles']:>9} {r['beams']:>7} "
             f"{r['us_per_particle_step_median']:>14.3f} [{r['us_per_particle_step_min']:.3f}-{r['us_per_particle_step_max']:.3f}]"
-            f"{'':>10} {r['compile_seconds']:>9.2f}"
+            f"{'':>10} {r['ns_per_beam_step_median']:>12.1f} {r['compile_seconds']:>9.2f}"
         )
+    print(f"float32 against float64 after {(1 + repeats) * steps} steps: positions {r32['position_error_vs_float64']:.2e} "
+          f"of the RMS displacement, top force {100 * r32['top_force_error_vs_float64']:+.4f} %")
     if not args.tiny or args.out:
         name = "engine_tiny" if args.tiny else "engine"
         print("written:", write_json(name, {"machine": machine_info(), "rows": rows}, args.out))

@@ -43,7 +43,7 @@ import numpy as np
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 import lammps_export as le  # noqa: E402
-from _machine import machine_info  # noqa: E402
+from _machine import machine_info, step_costs  # noqa: E402
 
 DEFAULT_LMP = os.path.join(HERE, ".lammps-venv", "bin", "lmp")
 INSTALL_HINT = ('python3 -m venv benchmarks/.lammps-venv && benchmarks/.lammps-venv/bin/pip install "lammps[mpi]"')
@@ -238,12 +238,10 @@ def modulus(step, strain, stress, window, n_steps):
     return float(a)
 
 
-def stats(seconds, n_particles, n_steps):
+def stats(seconds, n_particles, n_steps, n_beams):
     s = np.asarray(seconds, np.float64)
-    per = s / (n_particles * n_steps) * 1e6
     return {"wall_seconds_median": float(np.median(s)), "wall_seconds_min": float(s.min()),
-            "wall_seconds_max": float(s.max()), "us_per_particle_step_median": float(np.median(per)),
-            "us_per_particle_step_min": float(per.min()), "us_per_particle_step_max": float(per.max()),
+            "wall_seconds_max": float(s.max()), **step_costs(s, n_steps, n_particles, n_beams),
             "wall_seconds_all": s.tolist()}
 
 
@@ -409,7 +407,7 @@ def main(argv=None):
     rows, curves = [], {}
     for k in ranks:
         row = {"code": f"LAMMPS {k} rank{'s' if k > 1 else ''}", "ranks": k, "precision": "float64",
-               **stats(lm[k]["times"], n, args.steps), "process_seconds_all": lm[k]["process"]}
+               **stats(lm[k]["times"], n, args.steps, nb), "process_seconds_all": lm[k]["process"]}
         log = lm[k]["log"]
         # strain from the end layers' centroids (as bpmjax below), nominal 2 v t / H0 kept for comparison
         eps = ((log["v_ztop"][0] - log["v_ztop"]) - (log["v_zbot"][0] - log["v_zbot"])) / height
@@ -420,7 +418,7 @@ def main(argv=None):
         curves[row["code"]] = (eps, sig, row["youngs_modulus_gpa"] * 1e9)
         rows.append(row)
     for prec, d in bj.items():
-        row = {"code": f"bpmjax {prec}", "precision": prec, **stats(d["times"], n, args.steps),
+        row = {"code": f"bpmjax {prec}", "precision": prec, **stats(d["times"], n, args.steps, nb),
                "compile_seconds": d["compile_seconds"]}
         # sampled at the LAMMPS output steps (every --thermo steps), so both fits see the same points
         steps = np.arange(args.thermo, args.steps + 1, args.thermo)
@@ -476,11 +474,13 @@ def main(argv=None):
     payload = {"machine": machine_info(), "settings": settings, "rows": rows, "time_ratio": ratios,
                "modulus_rel_diff": moduli, "single_bond_check": bond_check}
 
-    print(f"\n{'code':>18} {'wall s (median [min-max])':>28} {'us/particle-step':>24} {'compile s':>9} {'E GPa':>8}")
+    print(f"\n{'code':>18} {'wall s (median [min-max])':>28} {'us/particle-step':>24} {'ns/beam-step':>12} "
+          f"{'compile s':>9} {'E GPa':>8}")
     for r_ in rows:
         print(f"{r_['code']:>18} {r_['wall_seconds_median']:>10.2f} [{r_['wall_seconds_min']:.2f}-{r_['wall_seconds_max']:.2f}]"
               f"{'':>5} {r_['us_per_particle_step_median']:>8.3f} [{r_['us_per_particle_step_min']:.3f}-"
-              f"{r_['us_per_particle_step_max']:.3f}] {r_.get('compile_seconds', float('nan')):>9.2f} "
+              f"{r_['us_per_particle_step_max']:.3f}] {r_['ns_per_beam_step_median']:>12.1f} "
+              f"{r_.get('compile_seconds', float('nan')):>9.2f} "
               f"{r_['youngs_modulus_gpa']:>8.3f}")
     for k, v in ratios.items():
         print(f"time ratio {k}: {v:.2f}")

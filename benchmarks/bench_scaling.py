@@ -97,6 +97,8 @@ def child(job: dict) -> list:
             "cpu_us_per_particle_step": float(np.median(cpu_per)),
             "cpu_us_per_particle_step_min": min(cpu_per),
             "cpu_us_per_particle_step_max": max(cpu_per),
+            "ns_per_beam_step": row["ns_per_beam_step"],
+            "cpu_ns_per_beam_step": float(np.median(cpu)) / (job["steps"] * max(row["n_beams"], 1)) * 1e9,
             "compile_s": row["compile_s"],
             "setup_incl_compile_and_warmup_s": setup_s,
             "rebuilds_per_1000_steps": row.get("rebuilds_per_1000_steps"),

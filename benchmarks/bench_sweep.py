@@ -107,6 +107,7 @@ def main(argv=None):
             "batch": b, "compile_s": compile_s, "chunk_s_median": med, "chunk_s_min": min(ts), "chunk_s_max": max(ts),
             "members_per_s": b / med, "speedup_vs_loop": (b / med) / loop_rate,
             "us_per_particle_step": med / (b * n * steps) * 1e6,
+            "ns_per_beam_step": med / (b * setup.n_beams * steps) * 1e9,
             "xla_temp_bytes_per_member": None if temp is None else temp / b,
             "estimated_bytes_per_member": member_bytes(sw.setup, sw.n_record, sw.curve_every, False),
             "max_rel_stress_diff_vs_single": err, "failed": int(np.sum(raw["status"] != 0)),

@@ -120,6 +120,7 @@ def run_case(group: str, label: str, overrides: dict) -> dict:
            "height_m": s["specimen"]["height_m"], "diameter_m": s["specimen"]["diameter_m"],
            **{k: _float(s[k]) for k in SUMMARY_KEYS},
            "us_per_particle_step": s["wall_seconds"] / (s["steps"] * s["n_particles"]) * 1e6,
+           "ns_per_beam_step": s["wall_seconds"] / (s["steps"] * max(s["n_beams"], 1)) * 1e9,
            "build_seconds": build_s, "compile_seconds": compile_s, "load_avg_1min_before": load,
            "warnings": [str(w.message) for w in caught]}
     print(f"  done {label}: {s['steps']} steps, {s['wall_seconds']:.1f} s, UCS {s['ucs_mpa']:.2f} MPa, "
@@ -221,6 +222,7 @@ def paper(default_row: dict, chunk_steps: int, repeats: int, full: bool) -> dict
         "us_per_particle_step_median": per_step / n * 1e6,
         "us_per_particle_step_min": min(times) / chunk_steps / n * 1e6,
         "us_per_particle_step_max": max(times) / chunk_steps / n * 1e6,
+        "ns_per_beam_step_median": per_step / setup.n_beams * 1e9,
         "extrapolation": {
             "note": "EXTRAPOLATED, not measured: default run's steps x height ratio x dt ratio, "
                     "times the median seconds per step of the timed chunk (early elastic stage)",
@@ -241,6 +243,7 @@ def paper(default_row: dict, chunk_steps: int, repeats: int, full: bool) -> dict
         s = res.summary
         out["full_run"] = {**{k: _float(s[k]) for k in SUMMARY_KEYS},
                            "us_per_particle_step": s["wall_seconds"] / (s["steps"] * n) * 1e6,
+                           "ns_per_beam_step": s["wall_seconds"] / (s["steps"] * setup.n_beams) * 1e9,
                            "warnings": [str(w.message) for w in caught]}
     return out
 
