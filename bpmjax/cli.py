@@ -333,7 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
             "P(t) = 4 P_max (exp(-B t/sqrt 2) - exp(-sqrt 2 B t)) ([pulse] p_max Pa, b 1/s) on the particles exposed "
             "to the charged wall, non-reflecting (or fixed, or free) sides and bottom, a free top, gravity. Writes "
             "DIR/summary.json, fragments.csv (per output time: mass kg, equivalent diameter mm, centroid m, velocity "
-            "m/s, layer), broken.csv, section.png, broken.png, run.h5 and run.xdmf. With no options: a 0.6 m block "
+            "m/s, layer), broken.csv, section.png, broken.png, flyrock.png (launch and fragment speeds), run.h5 and "
+            "run.xdmf; summary.json holds the crater depth and radius (m) and the fly-speed percentiles (m/s). [[layers]] "
+            "take their own beam, density and contact properties. With no options: a 0.6 m block "
             "of about 4,800 spheres to 20 ms (about 5 minutes on 2 cores, docs/blast.md)."
         ),
     )

@@ -25,9 +25,16 @@ TINY = dict(
     overrides={"specimen": {"size": [0.2, 0.2, 0.2], "r_min": 0.014, "r_max": 0.019},
                "borehole": {"radius": 0.025, "charge_length": 0.07, "stemming": 0.06},
                "simulation": {"precision": "float64"},
+               "contacts": {"youngs_modulus": 5.0e10, "poisson": 0.25, "restitution": 0.5, "friction": 0.5},
                "output": {"times": [1.0e-4, 2.0e-4]}},
-    layers=[{"name": "top", "thickness": 0.1, "youngs_modulus": 5e12}, {"name": "bottom", "thickness": 0.1}],
+    # per-layer contacts: the top layer its own, the bottom [contacts]'; the top's spheres lighter, so that the
+    # contact step must be taken for them
+    layers=[{"name": "top", "thickness": 0.1, "youngs_modulus": 5e12, "density": 2300.0,
+             "contact_youngs_modulus": 3.0e10, "contact_poisson": 0.2, "restitution": 0.3, "friction": 0.8},
+            {"name": "bottom", "thickness": 0.1}],
 )
+TOP_CONTACTS = {"youngs_modulus": 3.0e10, "poisson": 0.2, "restitution": 0.3, "friction": 0.8}
+BOTTOM_CONTACTS = TINY["overrides"]["contacts"]  # the bottom layer falls back to [contacts]
 
 
 # ---------------------------------------------------------------- the pulse, closed forms
@@ -199,6 +206,163 @@ def test_blast_run_energy_balance_and_outputs(tiny_run, tiny):
     assert set(loaded["broken_fraction_per_layer"]) == {"top", "bottom"}
 
 
+# ---------------------------------------------------------------- per-layer contacts
+def test_per_layer_contact_properties_per_particle(tiny):
+    cp = tiny.params.contact
+    top = tiny.layer_index == 0  # [[layers]] index 0: the top
+    assert 0 < top.sum() < len(top)
+    for field in ("youngs_modulus", "poisson", "restitution", "friction"):
+        value = np.asarray(getattr(cp, field))
+        assert value.shape == top.shape, field
+        np.testing.assert_array_equal(value[top], TOP_CONTACTS[field])
+        np.testing.assert_array_equal(value[~top], BOTTOM_CONTACTS[field])
+    # a layer's tag follows the height of its centre (the interface at z = 0.1 m)
+    z = np.asarray(tiny.state.position)[:, 2]
+    assert np.all(z[top] >= 0.1) and np.all(z[~top] < 0.1)
+    # layers that agree give one number (the program of a block of one contact material is unchanged)
+    one = blast.load_config(overrides=TINY["overrides"], layers=[{"thickness": 0.2}])
+    assert blast.contact_values(one, np.zeros(3, int))["friction"] == 0.5
+
+
+def test_a_pair_across_the_interface_combines_by_the_hertz_rule(tiny):
+    # one sphere of each layer, pressed by delta and sliding: the force from the two particles' own params
+    from bpmjax.contacts import hertz
+
+    top = np.nonzero(tiny.layer_index == 0)[0][0]
+    bottom = np.nonzero(tiny.layer_index == 1)[0][0]
+    cp = hertz.ContactParams(*(jnp.asarray(np.asarray(f)[[top, bottom]]) for f in tiny.params.contact))
+    r = np.asarray(tiny.model.topology.radius)[[top, bottom]]
+    m = tiny.mass[[top, bottom]]
+    t, b = TOP_CONTACTS, BOTTOM_CONTACTS
+    e_star = 1.0 / ((1 - t["poisson"] ** 2) / t["youngs_modulus"] + (1 - b["poisson"] ** 2) / b["youngs_modulus"])
+    g_star = 1.0 / (2 * (2 - t["poisson"]) * (1 + t["poisson"]) / t["youngs_modulus"]
+                    + 2 * (2 - b["poisson"]) * (1 + b["poisson"]) / b["youngs_modulus"])
+    r_star, m_star = r[0] * r[1] / r.sum(), m[0] * m[1] / m.sum()
+    delta = 1e-4 * r_star
+    x = np.array([[0.0, 0.0, 0.0], [r.sum() - delta, 0.0, 0.0]])
+    dt = 1e-7
+    s_n, s_t = 2 * e_star * math.sqrt(r_star * delta), 8 * g_star * math.sqrt(r_star * delta)
+    e_mean = 0.5 * (t["restitution"] + b["restitution"])
+    beta = math.log(e_mean) / math.sqrt(math.log(e_mean) ** 2 + math.pi**2)
+    gamma_n = -2 * math.sqrt(5 / 6) * beta * math.sqrt(s_n * m_star)
+    gamma_t = -2 * math.sqrt(5 / 6) * beta * math.sqrt(s_t * m_star)
+    approach = 0.05  # m/s
+    for slide in (1e-4, 10.0):  # m/s along y: sticking, then sliding
+        v = np.array([[0.0, 0.0, 0.0], [-approach, slide, 0.0]])
+        force, _, _, _ = hertz.contact_forces(jnp.asarray([[0, 1]], jnp.int32), jnp.asarray([True]), jnp.asarray(x),
+                                              jnp.asarray(v), jnp.zeros((2, 3)), jnp.asarray(r), jnp.asarray(m),
+                                              jnp.zeros((1, 3)), cp, dt)
+        f = np.asarray(force)[1]
+        f_n = 4 / 3 * e_star * math.sqrt(r_star) * delta**1.5 + gamma_n * approach
+        assert f[0] == pytest.approx(f_n, rel=1e-10)
+        stick = -(s_t * dt + gamma_t) * slide  # the spring's first step xi = v_t dt, and its damping
+        mu = 0.5 * (t["friction"] + b["friction"])
+        assert f[1] == pytest.approx(stick if abs(stick) < mu * f_n else -mu * f_n, rel=1e-10)
+        assert (abs(stick) < mu * f_n) == (slide < 1.0)
+
+
+def test_contact_time_step_is_the_lightest_spheres(tiny):
+    # the Hertz limit of the smallest sphere at the smallest density, with the stiffest E and nu of any layer
+    ct = tiny.config["contacts"]
+    r = float(np.min(np.asarray(tiny.model.topology.radius)))
+    e = max(TOP_CONTACTS["youngs_modulus"], BOTTOM_CONTACTS["youngs_modulus"])
+    nu = min(TOP_CONTACTS["poisson"], BOTTOM_CONTACTS["poisson"])
+
+    def limit(rho):
+        m_star, r_star, e_star = 0.5 * rho * 4 / 3 * math.pi * r**3, 0.5 * r, e / (2 * (1 - nu**2))
+        v = ct["max_speed"]
+        delta = (15 * m_star * v**2 / (16 * e_star * math.sqrt(r_star))) ** 0.4
+        omega = math.sqrt(2 * e_star * math.sqrt(r_star * delta) / m_star)
+        t_h = 2.87 * (m_star**2 / (r_star * e_star**2 * v)) ** 0.2
+        return min(2 / omega, t_h / ct["steps_per_contact"])
+
+    lightest = limit(TINY["layers"][0]["density"])
+    assert tiny.critical_time_step["contacts"] == pytest.approx(lightest, rel=1e-9)
+    assert lightest < limit(2650.0)  # the bottom's heavier spheres would allow a longer step
+    assert tiny.dt <= tiny.config["simulation"]["dt_safety"] * tiny.critical_time_step["critical"] * (1 + 1e-12)
+
+
+# ---------------------------------------------------------------- the crater
+def _lattice(n_xy=20, n_z=15, r=0.01, hole=0.03, hole_bottom=0.2):
+    """A simple cubic lattice of spheres of radius r touching (spacing 2r) in [-n_xy r, n_xy r]^2 x [0, 2 n_z r],
+    less a vertical borehole of radius ``hole`` from the top down to ``hole_bottom``."""
+    g = -n_xy * r + r + 2 * r * np.arange(n_xy)
+    zs = r + 2 * r * np.arange(n_z)
+    x = np.stack(np.meshgrid(g, g, zs, indexing="ij"), -1).reshape(-1, 3)
+    in_hole = (np.hypot(x[:, 0], x[:, 1]) - r < hole) & (x[:, 2] > hole_bottom)
+    return x[~in_hole], np.full(int((~in_hole).sum()), r)
+
+
+def test_crater_of_a_cone_removed_from_a_lattice():
+    r, top, hole = 0.01, 0.3, 0.03
+    x, radii = _lattice(r=r, hole=hole)
+    rho, depth_below_top = np.hypot(x[:, 0], x[:, 1]), top - x[:, 2]
+    for depth, radius in ((0.1, 0.15), (0.06, 0.09)):
+        cone = depth_below_top < depth * (1 - rho / radius)  # a cone of this depth on the axis, radius at the top
+        got = blast.crater(x, radii, cone, top, (0.0, 0.0), hole, 0.2)
+        assert got["particles"] == int(cone.sum())
+        # within a particle size: the lattice's spheres inside the cone reach to its surface to within 2r; its
+        # deepest solid point is at the hole's wall (the apex is in the hole): depth (1 - hole / radius)
+        at_wall = depth * (1 - hole / radius)
+        assert abs(got["depth_m"] - at_wall) < 2 * r and got["depth_m"] <= at_wall + r
+        assert abs(got["radius_m"] - radius) < 2 * r and got["radius_m"] <= radius + r
+    # lost spheres apart from the hole do not make a crater: a pocket under an intact surface (a camouflet)
+    # and a patch of spall at the surface far from the hole
+    pocket = np.hypot(x[:, 0] - 0.1, x[:, 1]) + np.abs(x[:, 2] - 0.1) < 0.04
+    spall = (np.hypot(x[:, 0] + 0.15, x[:, 1] + 0.15) < 0.03) & (depth_below_top < 0.02)
+    assert pocket.sum() > 0 and spall.sum() > 0
+    got = blast.crater(x, radii, cone | pocket | spall, top, (0.0, 0.0), hole, 0.2)
+    assert got["particles"] == int(cone.sum())
+    assert set(got["indices"].tolist()) == set(np.nonzero(cone)[0].tolist())
+    nothing = blast.crater(x, radii, pocket | spall, top, (0.0, 0.0), hole, 0.2)
+    assert nothing["depth_m"] == 0.0 and nothing["radius_m"] == 0.0 and nothing["particles"] == 0
+    # the crushed wall of the charge alone, below an intact collar, is no crater either
+    wall = (rho < hole + 3 * r) & (x[:, 2] < 0.2) & (x[:, 2] > 0.12)
+    assert blast.crater(x, radii, wall, top, (0.0, 0.0), hole, 0.12)["particles"] == 0
+
+
+def test_top_surface_particles_of_a_lattice():
+    x, radii = _lattice(n_xy=6, n_z=4)
+    seen = blast.top_surface_particles(x, radii, 0.08, (0.0, 0.0), 0.0)
+    np.testing.assert_array_equal(seen, x[:, 2] == x[:, 2].max())
+
+
+# ---------------------------------------------------------------- fly speeds
+def test_flyrock_plot_with_and_without_flyrock(tmp_path):
+    pytest.importorskip("matplotlib")
+    rng = np.random.default_rng(0)
+    blast.plot_flyrock(str(tmp_path / "some.png"), rng.uniform(5, 60, 40), [(1e-3, rng.uniform(0, 20, 12)),
+                                                                           (2e-3, np.zeros(0))])
+    blast.plot_flyrock(str(tmp_path / "none.png"), np.zeros(0), [(1e-3, np.zeros(0))])
+    for name in ("some.png", "none.png"):
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    p = blast.percentiles([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert p == {"p10": pytest.approx(1.4), "p50": 3.0, "p90": pytest.approx(4.6)}
+    assert blast.percentiles([]) == {"p10": None, "p50": None, "p90": None}
+
+
+def test_summary_fly_speeds_and_crater_agree_with_the_outputs(tiny_run, tiny):
+    res, out = tiny_run
+    s = json.loads((out / "summary.json").read_text())
+    launch = np.asarray(res.final_state.blast.launch_speed)[np.asarray(res.final_state.blast.frozen)]
+    if len(launch):
+        assert s["launch_speed_p90_m_per_s"] == pytest.approx(float(np.percentile(launch, 90)))
+    else:
+        assert s["launch_speed_p50_m_per_s"] is None and s["flyrock_particles"] == 0
+    with open(out / "fragments.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    for entry in s["fragments_at"]:
+        speeds = [float(r["speed_m_per_s"]) for r in rows if float(r["time_ms"]) == pytest.approx(entry["time_ms"], rel=1e-5)
+                  and r["fragment"] != "0" and r["flyrock_particles"] == "0"]
+        assert entry["detached_fragments"] == len(speeds)
+        if speeds:
+            assert entry["detached_speed_p50_m_per_s"] == pytest.approx(float(np.median(speeds)), rel=1e-5)
+    lx, ly, lz = tiny.config["specimen"]["size"]
+    assert s["crater_depth_m"] == s["fragments_at"][-1]["crater_depth_m"]
+    assert 0.0 <= s["crater_depth_m"] <= lz and 0.0 <= s["crater_radius_m"] <= math.hypot(lx, ly) / 2
+    assert "not measured" not in s["units"]
+
+
 # ---------------------------------------------------------------- fragments
 def test_fragments_of_a_hand_made_graph():
     # 7 particles: 0-1-2 a chain (intact), 3-4 broken, 4-5 intact, 6 alone
@@ -236,6 +400,11 @@ def test_passing_curve_and_x50():
     ("[pulse]\nb = -1e4\n", "[pulse] b", "must be positive"),
     ("[boundaries]\nsides = \"absorbing\"\n", "[boundaries] sides", "non_reflecting"),
     ("[output]\ntimes = [0.002, 0.001]\n", "[output] times", "increasing"),
+    ("[[layers]]\nthickness = 0.6\nfriction = -0.1\n", "[layers 0] friction", ">= 0"),
+    ("[[layers]]\nthickness = 0.6\nrestitution = 1.5\n", "[layers 0] restitution", "at most 1"),
+    ("[[layers]]\nthickness = 0.6\ncontact_poisson = 0.5\n", "[layers 0] contact_poisson", "Poisson"),
+    ("[[layers]]\nthickness = 0.3\n[[layers]]\nthickness = 0.3\ncontact_youngs_modulus = 0\n",
+     "[layers 1] contact_youngs_modulus", "positive"),
 ])
 def test_bad_config_values_get_one_clear_message(text, key, what):
     with pytest.raises(SceneError) as err:

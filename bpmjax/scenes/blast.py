@@ -39,7 +39,15 @@ by the seed expansion packer (``bpmjax.packing``) or read from a specimen file.
 Measurements at every ``[output] times`` (s): a frame in run.h5, the fragments (connected
 components of the intact beams, :func:`fragment_labels`) in fragments.csv, the flyrock; between
 them the broken beams per layer every ``[simulation] chunk_steps``.  summary.json holds the counts,
-broken fractions per layer, fragment figures, fly speeds and the energy balance.
+broken fractions per layer, fragment figures, fly speeds (percentiles; flyrock.png their distribution,
+:func:`plot_flyrock`), the crater's depth and radius (:func:`crater`: the lost spheres connected to the
+top surface and to the hole's wall, read on their places at t = 0) and the energy balance.
+
+Contacts per layer: ``[[layers]] contact_youngs_modulus``, ``contact_poisson``, ``restitution``,
+``friction`` (falling back to ``[contacts]``) fill per-particle contact parameters from each particle's
+layer (:func:`contact_values`); a pair across an interface combines them by ``bpmjax.contacts.hertz``
+(E*, G*; restitution and friction averaged); the contact step is the lightest sphere's
+(:func:`lightest_contact_time_step`).
 """
 from __future__ import annotations
 
@@ -85,7 +93,15 @@ _LAYER_KEYS = {
     "density": ("positive", 2650.0),  # kg/m^3, of the spheres
     "p_wave_speed": ("positive", None),  # m/s, for the dashpots; None: affine estimate
     "s_wave_speed": ("positive", None),
+    # the layer's spheres' contact properties; None: the [contacts] value (LAYER_CONTACT_KEYS)
+    "contact_youngs_modulus": ("positive", None),  # Pa
+    "contact_poisson": ("poisson", None),
+    "restitution": ("restitution", None),
+    "friction": ("nonnegative", None),
 }
+#: [[layers]] contact key -> the [contacts] key it falls back to (and the ContactParams field it fills)
+LAYER_CONTACT_KEYS = {"contact_youngs_modulus": "youngs_modulus", "contact_poisson": "poisson",
+                      "restitution": "restitution", "friction": "friction"}
 
 BLAST_SCHEMA = {
     "specimen": {
@@ -145,7 +161,8 @@ PAPER_PRESET = {
 }
 PAPER_LAYERS = [dict(layer, thickness=0.6) for layer in DEFAULT_LAYERS]  # the default's layers, 3x as thick
 
-OUTPUTS = ("summary.json", "fragments.csv", "broken.csv", "section.png", "broken.png", "run.h5", "run.xdmf")
+OUTPUTS = ("summary.json", "fragments.csv", "broken.csv", "section.png", "broken.png", "flyrock.png", "run.h5",
+           "run.xdmf")
 
 
 # ---------------------------------------------------------------- config
@@ -213,6 +230,9 @@ def load_config(path: str | None = None, text: str | None = None, overrides: dic
     for k, layer in enumerate(layer_list):
         if layer["name"] is None:
             layer["name"] = f"layer {k}"
+        for key, fallback in LAYER_CONTACT_KEYS.items():
+            if layer[key] is None:
+                layer[key] = sections["contacts"][fallback]
     sp, bh, pu, bd, sim = (sections[s] for s in ("specimen", "borehole", "pulse", "boundaries", "simulation"))
     sp["size"] = _vector(path, "specimen", "size", sp["size"], 3, "positive")
     bh["center"] = _vector(path, "borehole", "center", bh["center"], 2)
@@ -484,9 +504,36 @@ def blast_plan(cfg: BlastConfig, specimen: Specimen):
     plan = Plan(
         positions=x, radii=r, material=tags, beam_pairs=np.asarray(specimen.beam_pairs), beams=beams,
         damping=cfg["damping"], simulation=cfg["simulation"], density=cfg.material_values("density"),
-        contacts=cfg["contacts"], groups=groups, n_materials=n_layers, source=cfg.path,
+        contacts=contact_values(cfg, tags), groups=groups, n_materials=n_layers, source=cfg.path,
     )
     return plan, dict(tags=tags, wall=wall, faces=faces)
+
+
+def contact_values(cfg: BlastConfig, tags) -> dict:
+    """The plan's [contacts]: youngs_modulus, poisson, restitution and friction from each particle's layer
+    (``[[layers]] contact_youngs_modulus``, ``contact_poisson``, ``restitution``, ``friction``, which fall back
+    to ``[contacts]``): one number where all layers agree, else an (N,) array picked by the material tag.
+    A pair combines its two particles' values by ``bpmjax.contacts.hertz`` (E* and G* from E and nu;
+    restitution and friction averaged)."""
+    contacts = dict(cfg["contacts"])
+    tags = np.asarray(tags, np.int64)
+    for key, field in LAYER_CONTACT_KEYS.items():
+        per_tag = np.asarray(cfg.material_values(key), np.float64)
+        contacts[field] = float(per_tag[0]) if np.all(per_tag == per_tag[0]) else per_tag[tags]
+    return contacts
+
+
+def lightest_contact_time_step(model, params, state) -> float | None:
+    """The contact limit (s) of ``bpmjax.contacts.stage.critical_time_step`` for the lightest sphere: the
+    smallest radius at the smallest layer density, with the largest contact modulus and smallest Poisson's
+    ratio of any particle.  A lighter sphere has the higher contact frequency (omega ~ m^-0.4 at a given
+    impact speed) and the shorter Hertz time (~ m^0.4), so this is the binding case; None without contacts."""
+    from bpmjax.contacts import stage  # noqa: PLC0415
+
+    if model.spec.contacts is None:
+        return None
+    density = np.asarray(params.density)
+    return stage.critical_time_step(model, params._replace(density=density * 0 + density.min()), state)
 
 
 def _dashpot_stability(c_max_over_m: float, dt_crit: float) -> float:
@@ -552,6 +599,15 @@ def build_blast(cfg: BlastConfig, specimen: Specimen | None = None, specimen_pat
     model = dataclasses.replace(model, spec=dataclasses.replace(model.spec, blast=bspec))
     crit = dict(b.critical_time_step)
     dt = b.dt
+    lightest = lightest_contact_time_step(model, params, b.state)
+    if lightest is not None and lightest < crit.get("contacts", math.inf):
+        crit["contacts"] = lightest
+        crit["critical"] = min(crit["critical"], lightest)
+        if cfg["simulation"]["dt"] == "auto":
+            dt = min(dt, cfg["simulation"]["dt_safety"] * crit["critical"])
+        elif dt > crit["critical"]:
+            raise SceneError(f"{cfg.path}: [simulation] dt: {dt:.4g} s is above the contacts' critical step for the "
+                             f"lightest sphere, {crit['critical']:.4g} s; give a smaller dt or \"auto\"")
     if dashpots:
         c_over_m = float(np.max(np.linalg.eigvalsh(matrix).max(axis=1) / mass))
         factor = _dashpot_stability(c_over_m, crit["critical"])
@@ -660,6 +716,118 @@ def rosin_rammler(diameter_mm, mass_kg) -> dict:
     return {"x50_mm": float(xc * math.log(2.0) ** (1.0 / slope)), "uniformity": float(slope)}
 
 
+# ---------------------------------------------------------------- the crater
+#: gap (in mean radii) below which two spheres are neighbours for the crater's connectivity
+CRATER_GAP_RADII = 0.5
+
+
+def top_surface_particles(positions, radii, top, center, hole_radius, patch=None) -> np.ndarray:
+    """(N,) bool: the spheres seen from above, the first met by vertical rays down from above the top
+    ``top`` (m) on a grid of patches (default half the smallest radius) over the spheres' horizontal extent,
+    leaving out the rays into the borehole's mouth (within ``hole_radius`` m of the axis at ``center``)."""
+    x, r = np.asarray(positions, float), np.asarray(radii, float)
+    patch = 0.5 * float(r.min()) if patch is None else float(patch)
+    rmax = float(r.max())
+    lo = x[:, :2].min(axis=0) - r.max()
+    hi = x[:, :2].max(axis=0) + r.max()
+    n_u, n_v = (max(2, int(math.ceil((hi[k] - lo[k]) / patch))) for k in (0, 1))
+    gu = lo[0] + (np.arange(n_u) + 0.5) * (hi[0] - lo[0]) / n_u
+    gv = lo[1] + (np.arange(n_v) + 0.5) * (hi[1] - lo[1]) / n_v
+    uu, vv = (a.ravel() for a in np.meshgrid(gu, gv, indexing="ij"))
+    keep = np.hypot(uu - center[0], vv - center[1]) >= hole_radius
+    origins = np.stack([uu[keep], vv[keep], np.full(int(keep.sum()), top + 2.0 * rmax)], axis=1)
+    directions = np.zeros_like(origins)
+    directions[:, 2] = -1.0
+    near = np.nonzero(x[:, 2] + r > top - 4.0 * rmax)[0]
+    out = np.zeros(len(x), bool)
+    if len(near) and len(origins):
+        hit = first_hits(origins, directions, x[near], r[near])
+        # a ray that meets no sphere (it passes between them) marks none: first_hits gives it the nearest
+        met = np.sum((x[near][hit, :2] - origins[:, :2]) ** 2, axis=1) < r[near][hit] ** 2
+        out[near[hit[met]]] = True
+    return out
+
+
+def crater(positions0, radii, lost, top, center, hole_radius, hole_bottom_z) -> dict:
+    """The crater of a blast at one time (m), from where the spheres were at t = 0.
+
+    ``lost`` (N,) bool: the spheres that no longer belong in place (:func:`lost_particles`).  The crater is
+    the set of lost spheres connected, through lost neighbours (spheres whose gap at t = 0 is below
+    ``CRATER_GAP_RADII`` mean radii), both to the top surface (a lost sphere seen from above,
+    :func:`top_surface_particles`) and to the borehole's wall (a lost sphere within that gap of the hole,
+    radius ``hole_radius`` m about ``center`` (x, y), above ``hole_bottom_z``): the broken ground that
+    opens around the hole's collar, not a camouflet below an intact surface, nor spall apart from the hole.
+
+    Returns {"depth_m": the deepest point of a crater sphere below the top ``top`` (top - (z - r)),
+    "radius_m": the largest horizontal distance from the axis of a crater sphere at the top surface
+    (rho + r), "particles", "indices" (the crater's spheres)}; depth and radius are 0 when there is no crater."""
+    from scipy.sparse import coo_matrix  # noqa: PLC0415
+    from scipy.sparse.csgraph import connected_components  # noqa: PLC0415
+    from scipy.spatial import cKDTree  # noqa: PLC0415
+
+    x, r = np.asarray(positions0, float), np.asarray(radii, float)
+    lost = np.asarray(lost, bool)
+    gap = CRATER_GAP_RADII * float(r.mean())
+    idx = np.nonzero(lost)[0]
+    empty = {"depth_m": 0.0, "radius_m": 0.0, "particles": 0, "indices": np.zeros(0, np.int64)}
+    if not len(idx):
+        return empty
+    pairs = cKDTree(x[idx]).query_pairs(2.0 * float(r.max()) + gap, output_type="ndarray")
+    d = np.linalg.norm(x[idx[pairs[:, 0]]] - x[idx[pairs[:, 1]]], axis=1)
+    pairs = pairs[d < r[idx[pairs[:, 0]]] + r[idx[pairs[:, 1]]] + gap]
+    m = len(idx)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(m, m))
+    count, comp = connected_components(graph, directed=False)
+    surface = top_surface_particles(x, r, top, center, hole_radius)[idx]
+    rho = np.hypot(x[idx, 0] - center[0], x[idx, 1] - center[1])
+    wall = (rho - r[idx] < hole_radius + gap) & (x[idx, 2] + r[idx] > hole_bottom_z)
+    open_ = np.zeros(count, bool)
+    open_[np.unique(comp[surface])] = True
+    by_wall = np.zeros(count, bool)
+    by_wall[np.unique(comp[wall])] = True
+    inside = (open_ & by_wall)[comp]
+    if not np.any(inside):
+        return empty
+    sel = idx[inside]
+    depth = float(np.max(top - (x[sel, 2] - r[sel])))
+    at_top = inside & surface
+    radius = float(np.max(rho[at_top] + r[idx][at_top])) if np.any(at_top) else 0.0
+    return {"depth_m": depth, "radius_m": radius, "particles": int(len(sel)), "indices": sel}
+
+
+def lost_particles(setup: BlastSetup, state, labels) -> np.ndarray:
+    """(N,) bool: spheres no longer in place at ``state``: not in the block's remainder (fragment 0, the
+    largest), or moved more than one mean radius from where they were at t = 0 (frozen flyrock included)."""
+    x0 = np.asarray(setup.state.position, np.float64)
+    moved = np.linalg.norm(np.asarray(state.position, np.float64) - x0, axis=1)
+    r = np.asarray(setup.model.topology.radius, np.float64)
+    return (np.asarray(labels) != 0) | (moved > r.mean())
+
+
+def crater_of(setup: BlastSetup, state, labels) -> dict:
+    """:func:`crater` of the blast at ``state`` (fragment ``labels`` of that state)."""
+    cfg = setup.config
+    bh = cfg["borehole"]
+    return crater(np.asarray(setup.state.position, np.float64), np.asarray(setup.model.topology.radius, np.float64),
+                  lost_particles(setup, state, labels), cfg["specimen"]["size"][2], bh["center"], bh["radius"],
+                  hole_bottom(cfg))
+
+
+# ---------------------------------------------------------------- fly speeds
+def percentiles(values, qs=(10, 50, 90)) -> dict:
+    """{"p10": ..., "p50": ..., "p90": ...} of ``values`` (linear interpolation), None each when empty."""
+    v = np.asarray(values, np.float64)
+    return {f"p{q:g}": (float(np.percentile(v, q)) if len(v) else None) for q in qs}
+
+
+def detached_speeds(table) -> np.ndarray:
+    """m/s: the mass-weighted speeds of the detached fragments of a fragment table: every fragment but the
+    block's remainder (the largest), less those holding frozen flyrock (frozen: at rest, their speed is the
+    launch speed)."""
+    keep = (np.asarray(table["fragment"]) != 0) & (np.asarray(table["flyrock_particles"]) == 0)
+    return np.asarray(table["speed_m_per_s"], np.float64)[keep]
+
+
 # ---------------------------------------------------------------- the run
 @dataclasses.dataclass
 class BlastResult:
@@ -671,6 +839,7 @@ class BlastResult:
     final_state: Any
     steps: int
     wall_seconds: float
+    craters: list | None = None  # [crater dict (:func:`crater`)] at each output time
 
 
 def broken_per_layer(setup: BlastSetup, damage) -> np.ndarray:
@@ -725,6 +894,7 @@ def run_blast(setup: BlastSetup, out_dir: str | None = None, progress: bool = Fa
     model = setup.model
     frames = [(0.0, state)]
     fragments = []
+    craters = []
     measures = []
     contact_energy = [0.0]
     domain = setup.flight_box + np.array([[-1.0], [1.0]]) * 0.1 * float(np.ptp(setup.flight_box, axis=0).max())
@@ -769,6 +939,7 @@ def run_blast(setup: BlastSetup, out_dir: str | None = None, progress: bool = Fa
             append_frame(state)
             table, labels = fragment_table(setup, state)
             fragments.append((float(state.time), table, labels))
+            craters.append(crater_of(setup, state, labels))
     except runner.SimulationError as err:
         if writer is not None:
             writer.close(_concat_measures(measures), status=f"failed: {err}")
@@ -779,8 +950,8 @@ def run_blast(setup: BlastSetup, out_dir: str | None = None, progress: bool = Fa
         raise
     wall = time.perf_counter() - t0
     broken = {k: np.asarray(v) for k, v in broken.items()}
-    summary = summarize(setup, state, fragments, broken, done, wall, contact_energy[0])
-    result = BlastResult(summary, setup, frames, fragments, broken, state, done, wall)
+    summary = summarize(setup, state, fragments, broken, done, wall, contact_energy[0], craters=craters)
+    result = BlastResult(summary, setup, frames, fragments, broken, state, done, wall, craters)
     if out_dir is not None:
         if writer is not None:
             writer.close(_concat_measures(measures), status="complete", extra_attrs={"dt": setup.dt})
@@ -796,8 +967,9 @@ def _concat_measures(measures: list) -> dict:
 
 
 def summarize(setup: BlastSetup, state, fragments, broken, steps: int, wall_seconds: float,
-              contact_energy: float) -> dict:
-    """summary.json content (units in the key names and in "units")."""
+              contact_energy: float, craters: list | None = None) -> dict:
+    """summary.json content (units in the key names and in "units").  ``craters``: :func:`crater` at each
+    output time (default: computed here from each time's fragment labels, the last time's with ``state``)."""
     cfg = setup.config
     names = [layer["name"] for layer in cfg.layers]
     n_beams_layer = np.bincount(setup.beam_layer, minlength=len(names))
@@ -805,16 +977,27 @@ def summarize(setup: BlastSetup, state, fragments, broken, steps: int, wall_seco
     frozen = np.asarray(state.blast.frozen, bool)
     launch = np.asarray(state.blast.launch_speed, np.float64)[frozen]
     speed = np.linalg.norm(np.asarray(state.velocity, np.float64), axis=1)
+    if craters is None:
+        craters = [crater_of(setup, state, labels) if k == len(fragments) - 1 else None
+                   for k, (_, _, labels) in enumerate(fragments)]
     per_time = []
-    for t, table, _ in fragments:
+    for (t, table, _), cr in zip(fragments, craters):
         multi = table["particles"] >= 2
         rr = rosin_rammler(table["equivalent_diameter_mm"], table["mass_kg"])
+        detached = detached_speeds(table)
+        pct = percentiles(detached, (50, 90))
         per_time.append({
             "time_ms": t * 1e3, "fragments": int(len(table["fragment"])), "fragments_of_2_or_more_particles": int(multi.sum()),
             "largest_fragment_mass_fraction": float(table["mass_kg"][0] / table["mass_kg"].sum()),
             "x50_mm": x50(table["equivalent_diameter_mm"], table["mass_kg"]),
             "rosin_rammler_x50_mm": rr["x50_mm"], "rosin_rammler_uniformity": rr["uniformity"],
+            "detached_fragments": int(len(detached)),
+            "detached_speed_p50_m_per_s": pct["p50"], "detached_speed_p90_m_per_s": pct["p90"],
+            "crater_depth_m": cr["depth_m"] if cr is not None else None,
+            "crater_radius_m": cr["radius_m"] if cr is not None else None,
         })
+    last_crater = craters[-1] if craters else None
+    launch_pct = percentiles(launch)
     pu = cfg["pulse"]
     return {
         "particles": setup.model.spec.n_particles,
@@ -840,12 +1023,21 @@ def summarize(setup: BlastSetup, state, fragments, broken, steps: int, wall_seco
         "flyrock_particles": int(frozen.sum()),
         "largest_launch_speed_m_per_s": float(launch.max()) if len(launch) else 0.0,
         "median_launch_speed_m_per_s": float(np.median(launch)) if len(launch) else None,
+        "launch_speed_p10_m_per_s": launch_pct["p10"],
+        "launch_speed_p50_m_per_s": launch_pct["p50"],
+        "launch_speed_p90_m_per_s": launch_pct["p90"],
+        "crater_depth_m": last_crater["depth_m"] if last_crater is not None else None,
+        "crater_radius_m": last_crater["radius_m"] if last_crater is not None else None,
+        "crater_particles": last_crater["particles"] if last_crater is not None else None,
         "largest_speed_at_end_m_per_s": float(speed.max()),
         "energy": energy_balance(setup, state, contact_energy),
         "parameters": {**{sec: dict(vals) for sec, vals in cfg.sections.items()}, "layers": cfg.layers},
         "units": ("SI unless the key says otherwise: *_s s, *_ms ms, *_mm mm, *_m2 m^2, *_j J, *_pa Pa, *_per_s 1/s, "
                   "*_m_per_s m/s; fractions dimensionless; broken_fraction: broken beams / beams; x50 the size at 50 % "
-                  "mass passing (equivalent-sphere diameters of the fragments); crater figures not measured yet"),
+                  "mass passing (equivalent-sphere diameters of the fragments); crater_depth_m and crater_radius_m: the crater of "
+                  "broken ground open at the hole's collar, measured on the spheres' places at t = 0 (docs/blast.md, "
+                  "Crater); launch_speed_pXX: percentiles over the frozen flyrock particles, detached_speed_pXX: over "
+                  "the fragments other than the remainder and the frozen flyrock (mass-weighted fragment speeds)"),
     }
 
 
@@ -867,7 +1059,7 @@ def write_fragments(result: BlastResult, path: str) -> None:
 
 
 def write_outputs(result: BlastResult, out_dir: str) -> None:
-    """summary.json, fragments.csv, broken.csv, section.png, broken.png."""
+    """summary.json, fragments.csv, broken.csv, section.png, broken.png, flyrock.png."""
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "summary.json"), result.summary)
     write_fragments(result, os.path.join(out_dir, "fragments.csv"))
@@ -879,6 +1071,7 @@ def write_outputs(result: BlastResult, out_dir: str) -> None:
     try:
         plot_sections(result, os.path.join(out_dir, "section.png"))
         plot_broken(result, os.path.join(out_dir, "broken.png"))
+        plot_flyrock_result(result, os.path.join(out_dir, "flyrock.png"))
     except ImportError:  # matplotlib is an optional extra
         pass
 
@@ -958,6 +1151,68 @@ def plot_broken(result: BlastResult, path: str) -> None:
     save_figure(fig, path)
 
 
+def _cdf(a, speeds, **kw):
+    """A step plot of the empirical CDF (fraction of the values at or below each speed)."""
+    v = np.sort(np.asarray(speeds, np.float64))
+    a.step(np.concatenate([[0.0], v]), np.arange(len(v) + 1) / len(v), where="post", **kw)
+
+
+def plot_flyrock(path: str, launch, detached: list, title: str = "") -> None:
+    """flyrock.png: left, the launch speeds (m/s) of the frozen flyrock (histogram, counts, and its CDF);
+    right, the CDF of the speeds (m/s) of the detached fragments (:func:`detached_speeds`) at each output
+    time, ``detached`` = [(time s, speeds)].  Says so in the panel where there are none."""
+    launch = np.asarray(launch, np.float64)
+    fig, (a, b) = subplots(1, 2, figsize=(11.0, 4.4))
+    if len(launch):
+        a.hist(launch, bins=max(5, min(40, int(np.ceil(np.sqrt(len(launch)))))), color="C0", alpha=0.6,
+               label="particles per bin")
+        a.set_ylabel("flyrock particles per bin")
+        c = a.twinx()
+        _cdf(c, launch, color="C3", lw=1.2, label="cumulative fraction")
+        c.set_ylim(0.0, 1.02)
+        c.set_ylabel("cumulative fraction of the flyrock")
+        p = percentiles(launch, (50, 90))
+        for q, ls in (("p50", "--"), ("p90", ":")):
+            c.axvline(p[q], color="0.3", ls=ls, lw=0.8, label=f"{q} {p[q]:.1f} m/s")
+        c.legend(fontsize=8, loc="center right")
+        a.set_title(f"launch speeds of the {len(launch)} frozen flyrock particles", fontsize=9)
+    else:
+        a.text(0.5, 0.5, "no flyrock: no particle left the flight domain", ha="center", va="center",
+               transform=a.transAxes, fontsize=10)
+        a.set_title("launch speeds of the frozen flyrock", fontsize=9)
+        a.set_ylabel("flyrock particles per bin")
+    a.set_xlabel("launch speed (m/s)")
+    shown = 0
+    for k, (t, speeds) in enumerate(detached):
+        if len(speeds):
+            _cdf(b, speeds, color=f"C{k % 10}", lw=1.2, label=f"t = {t * 1e3:g} ms ({len(speeds)} fragments)")
+            shown += 1
+        else:
+            b.plot([], [], color=f"C{k % 10}", label=f"t = {t * 1e3:g} ms (no detached fragment)")
+    if not shown:
+        b.text(0.5, 0.5, "no detached fragment at any output time", ha="center", va="center", transform=b.transAxes,
+               fontsize=10)
+    b.set_ylim(0.0, 1.02)
+    b.set_xlabel("fragment speed (m/s, mass-weighted)")
+    b.set_ylabel("cumulative fraction of the detached fragments")
+    b.set_title("detached fragments (all but the remainder and the frozen flyrock)", fontsize=9)
+    if detached:
+        b.legend(fontsize=8, loc="lower right")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    save_figure(fig, path)
+
+
+def plot_flyrock_result(result: BlastResult, path: str) -> None:
+    """flyrock.png of a run (:func:`plot_flyrock`)."""
+    s = result.final_state
+    frozen = np.asarray(s.blast.frozen, bool)
+    launch = np.asarray(s.blast.launch_speed, np.float64)[frozen]
+    detached = [(t, detached_speeds(table)) for t, table, _ in result.fragments]
+    plot_flyrock(path, launch, detached, title=f"blast fly speeds: {result.summary['particles']} particles, flight "
+                 f"domain the block + {result.setup.config['boundaries']['flight_margin']:g} m")
+
+
 # ---------------------------------------------------------------- the command
 def run_command(args) -> int:
     """``bpmjax blast``: 0 done.  Bad input raises ``InputError`` (one line, exit code 2)."""
@@ -980,7 +1235,10 @@ def run_command(args) -> int:
     e = sm["energy"]
     print(f"{sm['steps']} steps ({sm['simulated_time_s'] * 1e3:g} ms) in {sm['wall_seconds']:.1f} s; broken beams "
           f"{sm['broken_fraction'] * 100:.2f} %, {sm['fragment_count']} fragments, x50 {sm['x50_mm']:.1f} mm, "
-          f"{sm['flyrock_particles']} flyrock particles (largest launch speed {sm['largest_launch_speed_m_per_s']:.1f} m/s); "
+          f"{sm['flyrock_particles']} flyrock particles (largest launch speed {sm['largest_launch_speed_m_per_s']:.1f} m/s"
+          + (f", p50 {sm['launch_speed_p50_m_per_s']:.1f} m/s, p90 {sm['launch_speed_p90_m_per_s']:.1f} m/s"
+             if sm['launch_speed_p50_m_per_s'] is not None else "")
+          + f"); crater depth {sm['crater_depth_m']:.3f} m, radius {sm['crater_radius_m']:.3f} m; "
           f"pressure work {e['pressure_work_j']:.4g} J, closing error {e['closing_error_j']:.3g} J")
     print(f"wrote {args.out}/{', '.join(OUTPUTS)}", file=sys.stdout)
     return 0
