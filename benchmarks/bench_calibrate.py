@@ -119,12 +119,17 @@ class Search:
         if self.wall_limit is not None and t - self.t0 > self.wall_limit:
             raise Budget("time limit")
         v = self.values_at(x)
-        s = self.f.hard_run(v).summary
+        from bpmjax.core.errors import SimulationError
+
+        try:
+            s = self.f.hard_run(v).summary
+        except SimulationError as e:  # the engine's own stop (energy growth, ...): a run without figures, counted
+            s = {"quasi_static": False, "quasi_static_error": math.inf, "error": str(e)[:300]}
         err = {k: self.f.achieved(s, k) / getattr(self.f.targets, k) - 1.0 for k in OBS}
-        score = self.f.score(s, {})
+        score = self.f.score(s, {}) if "error" not in s else math.inf
         self.runs.append({"x": [float(a) for a in x], "values": v, "errors": err, "score": score,
                           "quasi_static": bool(s["quasi_static"]), "seconds": time.perf_counter() - t,
-                          "elapsed_seconds": time.perf_counter() - self.t0})
+                          "elapsed_seconds": time.perf_counter() - self.t0, **({"error": s["error"]} if "error" in s else {})})
         print(f"  run {len(self.runs)}: " + ", ".join(f"{k} {100 * err[k]:+.1f} %" for k in OBS) + f" (score {score:.2f})",
               flush=True)
         if score <= 1.0:
@@ -246,10 +251,16 @@ def bts_check(cfg, values, seed_cfg):
     from calibrate.targets import rock_targets
     from calibrate.tension import TensionCheck
 
+    from bpmjax.core.errors import SimulationError
+
     tc = TensionCheck(replace_config(cfg, seed_cfg))
     seeds = [int(cfg["beams"]["seed"])]
     t0 = time.perf_counter()
-    base = tc.run(values, seeds)
+    try:
+        base = tc.run(values, seeds)
+    except SimulationError as e:
+        return {"values": values, "seeds": seeds, "usable": False, "error": str(e), "seconds": time.perf_counter() - t0,
+                "why": "the Brazilian check at this point stops with a simulation error (see error)"}
     out = {"values": values, "seeds": seeds, "bts_mpa": base["bts_mpa"], "quasi_static": bool(base["quasi_static"]),
            "quasi_static_error": base["quasi_static_error"], "n_particles": base["n_particles"],
            "n_beams": base["n_beams"], "diameter_m": base["diameter_m"], "thickness_m": base["thickness_m"],
@@ -342,21 +353,33 @@ def main(argv=None) -> int:
                     opts.beta_iterations, opts.scale_runs = 1, 2
                 f = fitter(opts, log=print)
                 t0 = time.perf_counter()
-                summary, _, _ = f.run(os.path.join(work, "fit"), progress=False)
-                met = summary["metrics"]
-                rows[m] = {"runs": summary["simulations"], "forward_equivalents": summary["forward_equivalents"],
-                           "wall_seconds": time.perf_counter() - t0, "converged": summary["converged"],
-                           "stopped": summary["status"], "iterations": summary["iterations"],
-                           **{f"{k.split('_')[0]}_error": met[k]["relative_error"]
-                              for k in OBS},
-                           "best_values": dict(f.state.values), "poisson_reachable": f.state.reachable.get("poisson"),
-                           "platen_speed_factor": summary["platen_speed_factor"],
-                           "note": "runs: every simulation (the Poisson stage's elastic runs, to half the target peak "
-                                   "strain, count as runs; forward_equivalents counts each as its share of a run)"}
+                from bpmjax.core.errors import SimulationError
+
+                try:
+                    summary, _, _ = f.run(os.path.join(work, "fit"), progress=False)
+                except SimulationError as e:  # the engine stopped one of the fit's runs: reported, not hidden
+                    rows[m] = {"runs": f.state.simulations, "wall_seconds": time.perf_counter() - t0, "converged": False,
+                               "stopped": f"SimulationError: {str(e)[:400]}", "young_error": None, "poisson_error": None,
+                               "ucs_error": None, "forward_equivalents": f.state.forward_equivalents}
+                    print(f"{LABELS[m]}: {rows[m]['stopped']}")
+                    summary = None
+                if summary is not None:
+                    met = summary["metrics"]
+                    rows[m] = {"runs": summary["simulations"], "forward_equivalents": summary["forward_equivalents"],
+                               "wall_seconds": time.perf_counter() - t0, "converged": summary["converged"],
+                               "stopped": summary["status"], "iterations": summary["iterations"],
+                               **{f"{k.split('_')[0]}_error": met[k]["relative_error"]
+                                  for k in OBS},
+                               "best_values": dict(f.state.values), "poisson_reachable": f.state.reachable.get("poisson"),
+                               "platen_speed_factor": summary["platen_speed_factor"],
+                               "note": "runs: every simulation (the Poisson stage's elastic runs, to half the target peak "
+                                       "strain, count as runs; forward_equivalents counts each as its share of a run)"}
                 if not args.tiny and not args.no_bts:
                     print("--- BTS check at the fit's point", flush=True)
                     extra["bts_check"] = bts_check(cfg, {**f.state.values}, size)
-                    print("BTS check:", {k: extra["bts_check"][k] for k in ("bts_mpa", "lab_bts_mpa", "usable", "why")})
+                    # also on its own (calibrate_bts.json): partial invocations running side by side rewrite calibrate.json
+                    write_json("calibrate_bts", {**extra["bts_check"], "uptime": uptime(), "machine": machine_info()}, args.out)
+                    print("BTS check:", {k: extra["bts_check"].get(k) for k in ("bts_mpa", "lab_bts_mpa", "usable", "why")})
             elif m == "nelder_mead":
                 rows[m] = run_nelder_mead(fitter(), args.budget, DIAMETER_RATIO_RANGE, args.wall_limit)
             elif m == "cma":
@@ -375,14 +398,17 @@ def main(argv=None) -> int:
 
     name = "calibrate_tiny" if args.tiny else "calibrate"
     out_dir = args.out or os.path.join(HERE, "results")
-    previous = {}
+    previous, kept = {}, {}
     path = os.path.join(out_dir, f"{name}.json")
     if os.path.exists(path) and set(methods) != set(METHODS):  # a partial run keeps the other methods' rows
         try:
             with open(path) as fh:
-                previous = json.load(fh).get("methods", {})
+                old = json.load(fh)
+            previous = old.get("methods", {})
+            kept = {k: old[k] for k in ("bts_check", "external_check") if k in old and k not in extra}
         except (OSError, ValueError, AttributeError):
             previous = {}
+    extra.update(kept)
     merged = {m: rows.get(m, previous.get(m)) for m in METHODS if m in rows or m in previous}
     payload = {
         "what": "runs and wall time to bring E, Poisson's ratio and UCS of a single-seed hard UCS run within the fit's "
