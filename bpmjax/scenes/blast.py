@@ -1106,8 +1106,10 @@ def plot_sections(result: BlastResult, path: str) -> None:
         colours[frozen[sel]] = (0.0, 0.0, 0.0, 1.0)
         a = ax[0, c]
         a.scatter(x[sel, 0], x[sel, 2], s=size_pt, c=colours, linewidths=0)
+        cr = result.craters[c] if result.craters else None
         a.set_title(f"t = {t * 1e3:g} ms: {len(table['fragment'])} fragments "
-                    f"({int(np.sum(table['particles'] >= 2))} of 2+ particles)", fontsize=9)
+                    f"({int(np.sum(table['particles'] >= 2))} of 2+ particles)"
+                    + (f"\ncrater depth {cr['depth_m']:.3f} m, radius {cr['radius_m']:.3f} m" if cr else ""), fontsize=9)
         sp = ax[1, c].scatter(x[sel, 0], x[sel, 2], s=size_pt, c=np.linalg.norm(np.asarray(s.velocity)[sel], axis=1),
                               cmap="viridis", vmin=0.0, vmax=speed_max, linewidths=0)
         ax[1, c].set_title(f"t = {t * 1e3:g} ms: speed", fontsize=9)
@@ -1185,10 +1187,10 @@ def plot_flyrock(path: str, launch, detached: list, title: str = "") -> None:
     shown = 0
     for k, (t, speeds) in enumerate(detached):
         if len(speeds):
-            _cdf(b, speeds, color=f"C{k % 10}", lw=1.2, label=f"t = {t * 1e3:g} ms ({len(speeds)} fragments)")
+            _cdf(b, speeds, color=f"C{k % 10}", lw=1.2, label=f"t = {t * 1e3:.3g} ms ({len(speeds)} fragments)")
             shown += 1
         else:
-            b.plot([], [], color=f"C{k % 10}", label=f"t = {t * 1e3:g} ms (no detached fragment)")
+            b.plot([], [], color=f"C{k % 10}", label=f"t = {t * 1e3:.3g} ms (no detached fragment)")
     if not shown:
         b.text(0.5, 0.5, "no detached fragment at any output time", ha="center", va="center", transform=b.transAxes,
                fontsize=10)
