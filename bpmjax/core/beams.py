@@ -42,6 +42,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 
+from bpmjax import native
 from bpmjax.core import quaternion as quat
 from bpmjax.core.safemath import _tiny, safe_norm, safe_sqrt
 
@@ -214,7 +215,24 @@ def loads_reference(spec, params, topo, position, quaternion, damage):
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
 def _loads(spec, params, topo, position, quaternion, damage):
-    return _closed_form_loads(spec, params, topo, position, quaternion, damage)
+    return _primal_loads(spec, params, topo, position, quaternion, damage)
+
+
+def _primal_loads(spec, params, topo, position, quaternion, damage):
+    """The closed form's values: on CPU by the native kernel where it is built and loads
+    (``bpmjax.native``; ``BPMJAX_NATIVE=0`` turns it off, tests/test_native.py ties the two),
+    elsewhere and otherwise by ``_closed_form_loads``.  Chosen while traced."""
+    args = (params, topo, position, quaternion, damage)
+    if not native.supports(position.dtype):
+        return _closed_form_loads(spec, *args)
+    return jax.lax.platform_dependent(*args, cpu=functools.partial(_native_loads, spec),
+                                      default=functools.partial(_closed_form_loads, spec))
+
+
+def _native_loads(spec, params, topo, position, quaternion, damage):
+    eps_th, ang_th = thresholds(spec, params, topo)
+    return native.loads(spec, section(params, topo), eps_th, ang_th, params.soft_temperature, topo, position,
+                        quaternion, damage)
 
 
 def _is_zero_tangent(t):
@@ -223,8 +241,10 @@ def _is_zero_tangent(t):
 
 def _loads_jvp(spec, primals, tangents):
     """Primal: the closed form.  Tangent: the jvp of ``loads_reference``, with respect to the
-    inputs that carry a tangent only (topology and unused parameters stay constants)."""
-    out = _closed_form_loads(spec, *primals)
+    inputs that carry a tangent only (topology and unused parameters stay constants).  The primal
+    is ``_loads`` itself, so that a derivative of this rule (second order) takes this rule again:
+    the native kernel has no derivative of its own."""
+    out = _loads(spec, *primals)
     leaves, tree = jax.tree_util.tree_flatten(primals)
     t_leaves = tree.flatten_up_to(tangents)
     live = [k for k, t in enumerate(t_leaves) if not _is_zero_tangent(t)]

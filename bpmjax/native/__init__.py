@@ -10,6 +10,7 @@ missing or fails to load, or when ``BPMJAX_NATIVE=0`` is set.  The kernel is onl
 from __future__ import annotations
 
 import ctypes
+import functools
 import glob
 import os
 
@@ -62,26 +63,39 @@ def unavailable_reason():
     return _state["why"]
 
 
-def loads(spec, params, topo, position, quaternion, damage, threads=0):
-    """``beams._closed_form_loads`` by the native kernel (primal only: no derivative rule of its own).
+def supports(dtype) -> bool:
+    """Whether the kernel is available for arrays of this dtype (float32, float64)."""
+    return jnp.dtype(dtype) in _TARGETS and available()
 
-    ``threads``: workers at most (the calling thread and threads - 1 tasks on XLA's intra-op pool; 0:
-    the pool's size)."""
-    from bpmjax.core import beams  # the section and thresholds, computed here as in the closed form
 
+def loads(spec, sec, eps_th, ang_th, soft_temperature, topo, position, quaternion, damage, threads=None):
+    """``beams._closed_form_loads`` by the native kernel (its values only: no derivative rule of its own).
+
+    ``sec``: ``beams.section``; ``eps_th``, ``ang_th``: ``beams.thresholds`` (scalars or (B,)).
+    Returns (force (N, 3), torque (N, 3), damage (B,), energy ()).  ``threads``: workers at most
+    (the calling thread and threads - 1 tasks on XLA's intra-op pool); None: ``BPMJAX_NATIVE_THREADS``,
+    else 0, the pool's size.  Under ``vmap`` every member runs in one call, one after the other.
+    """
     if not available():
         raise RuntimeError(f"the native beam kernel is not available: {unavailable_reason()}")
+    if threads is None:
+        threads = int(os.environ.get("BPMJAX_NATIVE_THREADS", "0"))
     dtype = position.dtype
-    sec = beams.section(params, topo)
-    eps_th, ang_th = beams.thresholds(spec, params, topo)
     n, b = position.shape[0], topo.beam_i.shape[0]
     shapes = (jax.ShapeDtypeStruct((n, 3), dtype), jax.ShapeDtypeStruct((n, 3), dtype),
               jax.ShapeDtypeStruct((b,), dtype), jax.ShapeDtypeStruct((), dtype))
     call = jax.ffi.ffi_call(_TARGETS[jnp.dtype(dtype)], shapes, vmap_method="expand_dims")
-    ops = [position, quaternion, damage, topo.beam_i, topo.beam_j, topo.beam_axis_i, topo.beam_axis_j,
-           topo.beam_perp_i, topo.beam_perp_j, topo.beam_length0, sec.axial, sec.bending, sec.torsion,
-           eps_th, ang_th, params.soft_temperature]
-    ops = [jnp.asarray(o, jnp.int32) if k in (3, 4) else jnp.asarray(o, dtype) for k, o in enumerate(ops)]
-    ops[13], ops[14] = jnp.broadcast_to(ops[13], (b,)), jnp.broadcast_to(ops[14], (b,))
-    return tuple(call(*ops, mode=np.int32(_MODES[spec.breakage]),
-                      twist_in_angle=bool(spec.twist_in_angle), threads=np.int64(threads)))
+    as_float = functools.partial(jnp.asarray, dtype=dtype)
+    ops = (position, quaternion, damage, jnp.asarray(topo.beam_i, jnp.int32), jnp.asarray(topo.beam_j, jnp.int32),
+           as_float(topo.beam_axis_i), as_float(topo.beam_axis_j), as_float(topo.beam_perp_i), as_float(topo.beam_perp_j),
+           as_float(topo.beam_length0), as_float(sec.axial), as_float(sec.bending), as_float(sec.torsion),
+           jnp.broadcast_to(as_float(eps_th), (b,)), jnp.broadcast_to(as_float(ang_th), (b,)), as_float(soft_temperature))
+    return tuple(call(*ops, mode=np.int32(_MODES[spec.breakage]), twist_in_angle=bool(spec.twist_in_angle),
+                      threads=np.int64(threads)))
+
+
+def isa():
+    """The instruction set the kernel runs on ("avx2" or "baseline"), or None when it is not available."""
+    if not available():
+        return None
+    return "avx2" if _state["lib"].BpmjaxBeamLoadsIsa() == 1 else "baseline"
