@@ -245,7 +245,24 @@ def external_check(fitter, specimen_path, base_path, work):
 
 
 def bts_check(cfg, values, seed_cfg):
-    """BTS of the fit's Brazilian disc at ``values`` and at each threshold x 0.5 (one seed): can it be a target?"""
+    """BTS of the fit's Brazilian disc at ``values`` and at each threshold x 0.5 (one seed): can it be a target?
+    When the check stops with a simulation error at the config's time step, it is tried again at half the
+    ``dt_safety`` (both reported)."""
+    from bpmjax.scenes.ucs import replace_config
+
+    out = _bts_check(cfg, values, seed_cfg)
+    if "error" in out:
+        safety = 0.5 * float(cfg["simulation"]["dt_safety"])
+        retry = _bts_check(replace_config(cfg, {"simulation": {"dt_safety": safety}}), values, seed_cfg)
+        retry["dt_safety"] = safety
+        out = {**retry, "at_config_dt_safety": out}
+        if "error" not in retry:
+            out["why"] += (f"; at the config's dt_safety {cfg['simulation']['dt_safety']} the check stops with a "
+                           f"simulation error (at_config_dt_safety), these figures are at dt_safety {safety}")
+    return out
+
+
+def _bts_check(cfg, values, seed_cfg):
     from bpmjax.scenes.ucs import replace_config
     from calibrate.fit import MIN_TENSION_SLOPE
     from calibrate.targets import rock_targets
@@ -278,6 +295,20 @@ def bts_check(cfg, values, seed_cfg):
     return out
 
 
+def bts_only(args) -> int:
+    from bpmjax.scenes.ucs import load_config
+    from calibrate.defaults import DEFAULT_CONFIG
+
+    with open(os.path.join(args.out or os.path.join(HERE, "results"), "calibrate.json")) as fh:
+        values = json.load(fh)["methods"]["bpmjax"]["best_values"]
+    up = uptime()
+    out = bts_check(load_config(DEFAULT_CONFIG), values, {"specimen": {"diameter": 0.010, "height": 0.020}} if args.small else {})
+    path = write_json("calibrate_bts", {**out, "uptime_start": up, "uptime_end": uptime(), "machine": machine_info()}, args.out)
+    print({k: out.get(k) for k in ("bts_mpa", "lab_bts_mpa", "usable", "why")})
+    print("wrote", path)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--small", action="store_true", help="a 242-sphere specimen (10 x 20 mm) instead of the calibration's 412")
@@ -288,18 +319,22 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, of {', '.join(METHODS)}")
     ap.add_argument("--gl-samples", type=int, default=12, help="GrainLearning samples per iteration (12)")
     ap.add_argument("--no-bts", action="store_true", help="skip the BTS check")
+    ap.add_argument("--bts-only", action="store_true",
+                    help="only the BTS check, at the bpmjax row's point of the results' calibrate.json")
     ap.add_argument("--tiny", action="store_true", help="smoke run: 83-sphere specimen, 1 iteration, budgets 2")
     ap.add_argument("--setup-grainlearning", action="store_true", help=f"make {GL_VENV} (grainlearning=={GL_VERSION}), exit")
     ap.add_argument("--out", default=None, help="output directory (default benchmarks/results)")
     args = ap.parse_args(argv)
     if args.setup_grainlearning:
         return setup_grainlearning()
+    if args.bts_only:
+        return bts_only(args)
     methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     unknown = set(methods) - set(METHODS)
     if unknown:
         ap.error(f"unknown methods {sorted(unknown)}; known: {', '.join(METHODS)}")
     if args.tiny:
-        args.budget, args.gl_samples, args.gl_budget = min(args.budget, 2), 2, None
+        args.budget, args.gl_samples, args.gl_budget = min(args.budget, 2), 2, 1
     up_start, date = uptime(), time.strftime("%Y-%m-%d %H:%M:%S %Z")
     print("uptime at start:", up_start)
 
@@ -348,9 +383,9 @@ def main(argv=None) -> int:
             t_up = uptime()
             print(f"--- {LABELS[m]} ({t_up})", flush=True)
             if m == "bpmjax":
-                opts = FitOptions(fit=FIT, iterations=1 if args.tiny else 8, **ONE_SEED)
-                if args.tiny:
-                    opts.beta_iterations, opts.scale_runs = 1, 2
+                opts = FitOptions(fit=FIT, iterations=0 if args.tiny else 8, **ONE_SEED)
+                if args.tiny:  # the script's path, not the fit (tested by its own tests): the fewest runs it makes
+                    opts.beta_iterations, opts.scale_runs = 0, 1
                 f = fitter(opts, log=print)
                 t0 = time.perf_counter()
                 from bpmjax.core.errors import SimulationError
