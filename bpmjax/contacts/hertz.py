@@ -22,6 +22,17 @@ shear modulus G*, radius R*, mass m* and overlap delta:
   the middle of the overlap is used instead because the two levers then add up to
   the centre distance, so pair loads conserve angular momentum exactly.
 - elastic energy: ``8/15 E* sqrt(R*) delta^2.5 + 1/2 S_t |xi|^2``.
+- dissipation (what the energy balance of a blast books, ``dissipation=True``): the damping part
+  of the force, ``-gamma_n v_n n - gamma_t v_t`` (the tangential part only while sticking), whose
+  power the engine takes at the step's full-step velocities, and the work of the Coulomb cap,
+  ``S_t (xi_trial - xi) . (xi_p + xi) / 2`` (``xi_trial`` the spring before the cap, ``xi`` after
+  it, ``xi_p`` the previous step's spring projected on this tangent plane): the slip against the
+  spring's mean force over the step (velocity Verlet drives the step's motion half by the load
+  before it and half by the load after it).  Apart from these, the spring's energy changes without work:
+  ``S_t`` follows the overlap, the projection on the new tangent plane shortens ``xi`` and the
+  spring is cut when the contact opens (the law's own non-conservation).  ``unworked`` is that
+  loss, ``1/2 S_t' |xi'|^2 - 1/2 S_t |xi_p|^2`` (primes: the previous step, its overlap taken as
+  ``delta + v_n dt``; ``xi_p`` the projected spring), of either sign.
 
 Pair keys: pairs are matched as lexicographically sorted (i, j) rows with a
 binary search (:func:`sort_pairs`), not as scalar keys ``i*(N+1)+j``, because
@@ -62,12 +73,21 @@ class ContactLoad(NamedTuple):
 
     force: (..., 3) N, total force on body j.  tangential: (..., 3) N, its
     tangential part.  history: (..., 3) m, updated spring.  energy: (...,) J.
+    damping: (..., 3) N, the viscous part of ``force`` (normal, and tangential
+    while sticking).  damping_tangential: (..., 3) N, its tangential part.
+    slip: (...,) J, the energy the Coulomb cap took out of the spring this step.
+    unworked: (...,) J, the spring energy lost this step without work (stiffness
+    change, projection, opening); negative where it was gained.
     """
 
     force: jax.Array
     tangential: jax.Array
     history: jax.Array
     energy: jax.Array
+    damping: jax.Array = None
+    damping_tangential: jax.Array = None
+    slip: jax.Array = None
+    unworked: jax.Array = None
 
 
 def effective_moduli(e_i, nu_i, e_j, nu_j):
@@ -113,12 +133,14 @@ def hertz_mindlin_law(normal, overlap, contact_velocity, history, active,
     f_n = (4.0 / 3.0) * e_star * sqrt_rd * delta - gamma_n * v_n
 
     xi = history - jnp.sum(history * normal, axis=-1, keepdims=True) * normal
+    xi_p = jnp.where(touch[..., None], xi, 0.0)
     xi = xi + v_t * dt
     f_t = -s_t[..., None] * xi - gamma_t[..., None] * v_t
     limit = friction * jnp.abs(f_n)
     f_t_norm = safe_norm(f_t)
     slip = f_t_norm > limit
     f_t = jnp.where(slip[..., None], f_t * safe_divide(limit, f_t_norm)[..., None], f_t)
+    xi_trial = xi
     xi = jnp.where(slip[..., None], -safe_divide(f_t, s_t[..., None]), xi)
 
     f_n = jnp.where(touch, f_n, 0.0)
@@ -126,8 +148,25 @@ def hertz_mindlin_law(normal, overlap, contact_velocity, history, active,
     xi = jnp.where(touch[..., None], xi, 0.0)
     energy = jnp.where(touch, (8.0 / 15.0) * e_star * sqrt_rd * delta**2
                        + 0.5 * s_t * jnp.sum(xi * xi, axis=-1), 0.0)
+    # the dissipative parts (unused outputs cost nothing under jit): the viscous force, and the energy
+    # the cap removed from the spring (the spring alone carries the capped force: no damping then)
+    damp_t = jnp.where((touch & ~slip)[..., None], -gamma_t[..., None] * v_t, 0.0)
+    damp = jnp.where(touch[..., None], (-gamma_n * v_n)[..., None] * normal, 0.0) + damp_t
+    # the cap's work: the spring's slip xi_trial - xi against its mean force over the step,
+    # S_t (xi_p + xi) / 2 (the load at each end of the step drives half the step's motion)
+    slip_energy = jnp.where(touch & slip, 0.5 * s_t * jnp.sum((xi_trial - xi) * (xi + xi_p), axis=-1), 0.0)
+    # the spring's energy at the end of the previous step (its overlap from this one and the separation
+    # rate) less the projected spring's at this overlap: lost without work
+    delta_old = jnp.where(active, jnp.maximum(overlap + v_n * dt, 0.0), 0.0)
+    s_t_old = 8.0 * g_star * safe_sqrt(r_star * delta_old)
+    unworked = 0.5 * (s_t_old * jnp.sum(history * history, axis=-1) - s_t * jnp.sum(xi_p * xi_p, axis=-1))
+    # and the work the spring's force did on this step's motion v_t dt = xi_trial - xi_p over its change
+    # of stiffness: half of the motion is driven by the load before it, -S_t' xi_p, not -S_t xi_p
+    unworked = unworked + 0.5 * (s_t_old - s_t) * jnp.sum((xi_trial - xi_p) * xi_p, axis=-1)
+    unworked = jnp.where(active, unworked, 0.0)
     return ContactLoad(force=f_n[..., None] * normal + f_t, tangential=f_t,
-                       history=xi, energy=energy)
+                       history=xi, energy=energy, damping=damp, damping_tangential=damp_t, slip=slip_energy,
+                       unworked=unworked)
 
 
 def _per_pair(value, i, j, dtype):
@@ -139,7 +178,7 @@ def _per_pair(value, i, j, dtype):
 
 
 def contact_forces(pairs, pair_active, x, v, w, radii, mass, history,
-                   params: ContactParams, dt):
+                   params: ContactParams, dt, dissipation: bool = False):
     """Particle-particle Hertz-Mindlin loads over a pair list.
 
     pairs (C, 2) int32, padded with N.  pair_active (C,) bool: slots to evaluate
@@ -149,7 +188,11 @@ def contact_forces(pairs, pair_active, x, v, w, radii, mass, history,
     dt s.
 
     Returns ``force`` (N, 3) N, ``torque`` (N, 3) N m, ``new_history`` (C, 3) m
-    and ``energy`` () J, the elastic energy stored in the contacts.
+    and ``energy`` () J, the elastic energy stored in the contacts.  With
+    ``dissipation`` (static) also ``damping_force`` (N, 3) N and ``damping_torque``
+    (N, 3) N m, the viscous parts of force and torque (their power is the damping's
+    dissipation rate), ``slip`` () J, the energy the Coulomb cap removed this step, and
+    ``unworked`` () J, the spring energy lost without work (``hertz_mindlin_law``).
     """
     with jax.named_scope("hertz_contacts"):
         n = x.shape[0]
@@ -183,9 +226,16 @@ def contact_forces(pairs, pair_active, x, v, w, radii, mass, history,
         # (2C, 6) rows [force, torque]; row N collects the padding and is dropped
         torque_i = -jnp.cross(lever_i[:, None] * normal, load.tangential)
         torque_j = -jnp.cross(lever_j[:, None] * normal, load.tangential)
-        rows = jnp.concatenate([jnp.concatenate([-load.force, torque_i], axis=-1),
-                                jnp.concatenate([load.force, torque_j], axis=-1)])
+        row_i = [-load.force, torque_i]
+        row_j = [load.force, torque_j]
+        if dissipation:  # the viscous parts too, in the same scatter
+            row_i += [-load.damping, -jnp.cross(lever_i[:, None] * normal, load.damping_tangential)]
+            row_j += [load.damping, -jnp.cross(lever_j[:, None] * normal, load.damping_tangential)]
+        rows = jnp.concatenate([jnp.concatenate(row_i, axis=-1), jnp.concatenate(row_j, axis=-1)])
         loads = jax.ops.segment_sum(rows, jnp.concatenate([i, j]), num_segments=n + 1)[:n]
+        if dissipation:
+            return (loads[:, :3], loads[:, 3:6], load.history, jnp.sum(load.energy),
+                    loads[:, 6:9], loads[:, 9:], jnp.sum(load.slip), jnp.sum(load.unworked))
         return loads[:, :3], loads[:, 3:], load.history, jnp.sum(load.energy)
 
 

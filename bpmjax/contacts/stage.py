@@ -93,8 +93,19 @@ def resize(spec, state: ContactState, position, radii) -> ContactState:
     return state._replace(neighbours=new, history=hist)
 
 
-def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, damage):
-    """(force (N,3), torque (N,3), contact state, energy (), wall reaction (W,3), error bits ())."""
+class Dissipation(NamedTuple):
+    """The dissipative parts of the contact loads of one evaluation (``loads(..., dissipation=True)``)."""
+
+    damping_force: Any  # (N,3) N, viscous part of the contact forces on the spheres
+    damping_torque: Any  # (N,3) N m
+    damping_reaction: Any  # (W,3) N, viscous part of the force on each wall
+    slip: Any  # () J, energy the Coulomb cap took out of the tangential springs
+    unworked: Any  # () J, tangential spring energy lost without work (hertz.hertz_mindlin_law), either sign
+
+
+def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, damage, dissipation: bool = False):
+    """(force (N,3), torque (N,3), contact state, energy (), wall reaction (W,3), error bits ()), and with
+    ``dissipation`` (static) a :class:`Dissipation` after them."""
     spec, topo = model.spec, model.topology
     n = spec.n_particles
     dtype = x.dtype
@@ -103,7 +114,13 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
     energy = jnp.zeros((), dtype)
     error = jnp.zeros((), jnp.int32)
     reaction = jnp.zeros((spec.n_walls, 3), dtype)
+    diss = Dissipation(force, torque, reaction, energy, energy)
     cspec = spec.contacts
+    kw = dict(dissipation=True) if dissipation else {}
+
+    def add(d, parts):
+        return d._replace(damping_force=d.damping_force + parts[0], damping_torque=d.damping_torque + parts[1],
+                          slip=d.slip + parts[-2], unworked=d.unworked + parts[-1])
     nl = None
     if cspec is not None and cspec.neighbours is not None:
         nspec = cspec.neighbours
@@ -123,8 +140,8 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
                 active = valid & ~bonded
             else:
                 active = valid
-            f, t, history, e = hertz.contact_forces(nl.pairs, active, x, v, w, topo.radius, mass, history,
-                                                    params.contact, params.dt)
+            f, t, history, e, *extra = hertz.contact_forces(nl.pairs, active, x, v, w, topo.radius, mass, history,
+                                                            params.contact, params.dt, **kw)
         elif spec.n_beams:
             nl = jax.lax.cond(
                 neighbours.shared_decision(nspec, nl.stale),
@@ -132,43 +149,52 @@ def loads(model, params, cstate: ContactState, wall_position, x, v, w, mass, dam
                 lambda lst: lst,
                 nl,
             )
-            f, t, history, e, nl = _candidate_contacts(nspec, nl, valid, x, v, w, topo.radius, mass, history,
-                                                       params, damage)
+            f, t, history, e, nl, *extra = _candidate_contacts(nspec, nl, valid, x, v, w, topo.radius, mass,
+                                                               history, params, damage, dissipation)
         else:  # no beams: every pair in the list is a candidate, no compaction to make
             nl = nl._replace(stale=jnp.zeros((), bool))
-            f, t, history, e = jax.lax.cond(
+            zeros = jnp.zeros((n, 3), dtype)
+            f, t, history, e, *extra = jax.lax.cond(
                 neighbours.shared_decision(nspec, nl.n_pairs > 0),
                 lambda h: hertz.contact_forces(nl.pairs, valid, x, v, w, topo.radius, mass, h, params.contact,
-                                               params.dt),
-                lambda h: (jnp.zeros((n, 3), dtype), jnp.zeros((n, 3), dtype), h, jnp.zeros((), dtype)),
+                                               params.dt, **kw),
+                lambda h: (zeros, zeros, h, jnp.zeros((), dtype)) + ((zeros, zeros, jnp.zeros((), dtype),
+                                                                      jnp.zeros((), dtype)) if dissipation else ()),
                 history,
             )
         force, torque, energy = force + f, torque + t, energy + e
+        if dissipation:
+            diss = add(diss, extra)
         cstate = cstate._replace(history=history)
     if spec.n_walls:
         if nl is not None and cspec.compact:
             nspec = cspec.neighbours
-            f, t, reaction, wh, e, count = walls.wall_forces_compact(
+            f, t, reaction, wh, e, *extra, count = walls.wall_forces_compact(
                 wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt,
-                params.contact, nspec.wall_slots, share=lambda flag: neighbours.shared_decision(nspec, flag))
+                params.contact, nspec.wall_slots, share=lambda flag: neighbours.shared_decision(nspec, flag), **kw)
             most = jnp.max(count)
             nl = nl._replace(
                 overflow=nl.overflow | jnp.where(most > nspec.wall_slots, neighbours.WALL_OVERFLOW, 0).astype(jnp.int32),
                 n_wall_contacts=jnp.maximum(nl.n_wall_contacts, most))
         else:
-            f, t, reaction, wh, e = walls.wall_forces(
-                wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt, params.contact
-            )
+            f, t, reaction, wh, e, *extra = walls.wall_forces(
+                wall_position, params.walls, x, v, w, topo.radius, mass, cstate.wall_history, params.dt, params.contact,
+                **kw)
         force, torque, energy = force + f, torque + t, energy + e
+        if dissipation:
+            diss = add(diss, extra)._replace(damping_reaction=extra[2])
         cstate = cstate._replace(wall_history=wh)
     if nl is not None:
         error = jnp.where(nl.overflow != 0, int(Error.NEIGHBOUR_OVERFLOW), 0).astype(jnp.int32)
         cstate = cstate._replace(neighbours=nl)
+    if dissipation:
+        return force, torque, cstate, energy, reaction, error, diss
     return force, torque, cstate, energy, reaction, error
 
 
-def _candidate_contacts(nspec, nl, valid, x, v, w, radii, mass, history, params, damage):
-    """Hertz-Mindlin loads of the candidate slots (no intact beam), compacted; (f, t, history, e, nl)."""
+def _candidate_contacts(nspec, nl, valid, x, v, w, radii, mass, history, params, damage, dissipation=False):
+    """Hertz-Mindlin loads of the candidate slots (no intact beam), compacted; (f, t, history, e, nl), and with
+    ``dissipation`` the damping force, torque, slip and unworked energies after them."""
     with jax.named_scope("contact_candidates"):
         n = x.shape[0]
         dtype = x.dtype
@@ -186,15 +212,17 @@ def _candidate_contacts(nspec, nl, valid, x, v, w, radii, mass, history, params,
             index = neighbours.compact_indices(candidate, k)  # candidate slots in order, padded with C (a padding row)
             pairs = jnp.concatenate([nl.pairs, jnp.full((1, 2), n, jnp.int32)])[index]
             old = jnp.concatenate([h, jnp.zeros((1, 3), h.dtype)])[index]
-            f, t, new, e = hertz.contact_forces(pairs, index < capacity, x, v, w, radii, mass, old,
-                                                params.contact, params.dt)
-            return f, t, h.at[index].set(new, mode="drop"), e
+            f, t, new, e, *extra = hertz.contact_forces(pairs, index < capacity, x, v, w, radii, mass, old,
+                                                        params.contact, params.dt, dissipation=dissipation)
+            return (f, t, h.at[index].set(new, mode="drop"), e, *extra)
 
         def skip(h):
-            return jnp.zeros((n, 3), dtype), jnp.zeros((n, 3), dtype), h, jnp.zeros((), dtype)
+            zeros = jnp.zeros((n, 3), dtype)
+            zero = jnp.zeros((), dtype)
+            return (zeros, zeros, h, zero) + ((zeros, zeros, zero, zero) if dissipation else ())
 
-        f, t, history, e = jax.lax.cond(neighbours.shared_decision(nspec, count > 0), evaluate, skip, history)
-        return f, t, history, e, nl
+        f, t, history, e, *extra = jax.lax.cond(neighbours.shared_decision(nspec, count > 0), evaluate, skip, history)
+        return (f, t, history, e, nl, *extra)
 
 
 def critical_time_step(model, params, state):

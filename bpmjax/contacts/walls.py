@@ -47,7 +47,7 @@ def _per_particle(value, dtype):
 
 
 def wall_forces(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, history, dt,
-                params: ContactParams):
+                params: ContactParams, dissipation: bool = False):
     """Sphere-wall loads for every sphere against every wall.
 
     wall_point_now (W, 3) m, the planes' current points.  x (N, 3) m, v (N, 3)
@@ -58,7 +58,11 @@ def wall_forces(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, h
 
     Returns ``force`` (N, 3) N and ``torque`` (N, 3) N m on the spheres,
     ``reaction`` (W, 3) N, the force on each wall, ``new_history`` (N, W, 3) m and
-    ``energy`` () J stored in the wall contacts.
+    ``energy`` () J stored in the wall contacts.  With ``dissipation`` (static) also the
+    viscous parts ``damping_force`` (N, 3) N and ``damping_torque`` (N, 3) N m on the spheres
+    and ``damping_reaction`` (W, 3) N on the walls, ``slip`` () J, the energy the Coulomb
+    cap removed this step, and ``unworked`` () J, the spring energy lost without work
+    (``hertz.hertz_mindlin_law``).
     """
     with jax.named_scope("wall_contacts"):
         dtype = x.dtype
@@ -84,6 +88,10 @@ def wall_forces(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, h
         force = -jnp.sum(load.force, axis=1)
         torque = -jnp.sum(jnp.cross(lever[..., None] * normal, load.tangential), axis=1)
         reaction = jnp.sum(load.force, axis=0)
+        if dissipation:
+            return (force, torque, reaction, load.history, jnp.sum(load.energy), -jnp.sum(load.damping, axis=1),
+                    -jnp.sum(jnp.cross(lever[..., None] * normal, load.damping_tangential), axis=1),
+                    jnp.sum(load.damping, axis=0), jnp.sum(load.slip), jnp.sum(load.unworked))
         return force, torque, reaction, load.history, jnp.sum(load.energy)
 
 
@@ -99,7 +107,7 @@ def touching_lists(touch, capacity: int):
 
 
 def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, history, dt,
-                        params: ContactParams, capacity: int, share=None):
+                        params: ContactParams, capacity: int, share=None, dissipation: bool = False):
     """:func:`wall_forces`, with the law evaluated only on the spheres that touch a wall.
 
     The signed distances (N, W) are computed for every sphere (cheap); the spheres that
@@ -112,7 +120,8 @@ def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii,
 
     Returns ``(force, torque, reaction, new_history, energy, count)``, the first five as
     :func:`wall_forces`, and ``count`` (W,) int32, the spheres touching each wall
-    (``count > capacity``: overflow, the loads are incomplete).
+    (``count > capacity``: overflow, the loads are incomplete).  With ``dissipation`` the five
+    dissipation outputs of :func:`wall_forces` come between ``energy`` and ``count``.
     """
     with jax.named_scope("wall_contacts"):
         n, n_walls = x.shape[0], history.shape[1]
@@ -151,16 +160,26 @@ def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii,
                 e_star, g_star, radii[pc], mass[pc], at(params.restitution),
                 wall_params.friction.astype(dtype)[:, None], dt)
             torque_rows = -jnp.cross(lever[..., None] * normal, load.tangential)
-            both = jnp.concatenate([-load.force, torque_rows], axis=-1).reshape(-1, 6)
+            parts = [-load.force, torque_rows]
+            if dissipation:
+                parts += [-load.damping, -jnp.cross(lever[..., None] * normal, load.damping_tangential)]
+            both = jnp.concatenate(parts, axis=-1).reshape(-1, 6 * (len(parts) // 2))
             loads = jax.ops.segment_sum(both, index.reshape(-1), num_segments=n + 1)[:n]
             new_history = (jnp.zeros((n + 1, n_walls, 3), dtype)
                            .at[index, rows].set(load.history, mode="drop")[:n])
-            return (loads[:, :3], loads[:, 3:], jnp.sum(load.force, axis=1), new_history,
-                    jnp.sum(load.energy))
+            out = (loads[:, :3], loads[:, 3:6], jnp.sum(load.force, axis=1), new_history,
+                   jnp.sum(load.energy))
+            if dissipation:
+                out += (loads[:, 6:9], loads[:, 9:], jnp.sum(load.damping, axis=1), jnp.sum(load.slip),
+                        jnp.sum(load.unworked))
+            return out
 
         def skip(history):
             zeros = jnp.zeros((n, 3), dtype)
-            return zeros, zeros, jnp.zeros((n_walls, 3), dtype), jnp.zeros_like(history), jnp.zeros((), dtype)
+            out = zeros, zeros, jnp.zeros((n_walls, 3), dtype), jnp.zeros_like(history), jnp.zeros((), dtype)
+            if dissipation:
+                out += (zeros, zeros, jnp.zeros((n_walls, 3), dtype), jnp.zeros((), dtype), jnp.zeros((), dtype))
+            return out
 
-        force, torque, reaction, new_history, energy = jax.lax.cond(decide, evaluate, skip, history)
-        return force, torque, reaction, new_history, energy, jnp.sum(touch, axis=0, dtype=jnp.int32)
+        out = jax.lax.cond(decide, evaluate, skip, history)
+        return out + (jnp.sum(touch, axis=0, dtype=jnp.int32),)

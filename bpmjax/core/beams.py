@@ -173,6 +173,17 @@ def effective_damage(spec, damage):
     return damage
 
 
+def released_energy(spec, params, topo, position, quaternion, damage_before, damage_after):
+    """() J: the strain energy the beams give up when their damage goes from ``damage_before`` to
+    ``damage_after`` at this configuration: the sum of (w_before - w_after) U, w = 1 - effective damage,
+    U the beam's energy (``kinematics`` and ``energies``, the energy ``loads`` uses).  A beam that breaks
+    (hard mode) gives its whole U; an unchanged one nothing."""
+    kin = kinematics(topo, position, quaternion)
+    u = energies(section(params, topo), topo, kin)
+    drop = effective_damage(spec, damage_after) - effective_damage(spec, damage_before)
+    return jnp.sum(drop * u)
+
+
 def broken_count(spec, damage):
     """Broken beams (hard, straight_through) or the sum of damage (soft): () float."""
     if spec.breakage == "straight_through":

@@ -80,6 +80,19 @@ class BlastState(NamedTuple):
     frozen_kinetic: Any  # () J, kinetic energy the frozen flyrock carried when it was frozen
     frozen: Any  # (N,) bool, frozen flyrock
     launch_speed: Any  # (N,) m/s, speed when frozen (0 while not frozen)
+    # () J, energy the contacts dissipated: the work of their viscous forces (normal, and tangential while
+    # sticking) and the work of the Coulomb cap on the tangential springs' slip (bpmjax.contacts.hertz)
+    contact_dissipated: Any = None
+    # () J, strain energy the beams held when they broke (engine.step: the mean of its values at the last
+    # intact configuration and at the one that broke them)
+    beam_broken: Any = None
+    # () J, contact energy lost with no work done: the tangential springs' (their stiffness follows the
+    # overlap, the projection on a turned contact plane, the cut when a contact opens), less the Hertz energy a
+    # broken beam's overlapping pair starts its contact with; negative where they gained it
+    contact_unworked: Any = None
+    # () J, the net energy the last step's non-conservative loads booked (dt F . v of the pressure, support,
+    # gravity, dashpots, damping and viscous contact forces): the balance at a state takes half of it back
+    last_step_work: Any = None
 
 
 def pulse_exponential(t, p_max, decay):
@@ -146,4 +159,4 @@ def outside(bp: BlastParams, position):
 def init_state(spec: BlastSpec, bp: BlastParams, position) -> BlastState:
     zero = jnp.zeros((), position.dtype)
     frozen = outside(bp, position) if spec.flight else jnp.zeros(position.shape[:1], bool)
-    return BlastState(zero, zero, zero, frozen, jnp.zeros(position.shape[:1], position.dtype))
+    return BlastState(zero, zero, zero, frozen, jnp.zeros(position.shape[:1], position.dtype), zero, zero, zero, zero)

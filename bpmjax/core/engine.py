@@ -19,9 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from bpmjax.core import beams, blastload, volumetric
+from bpmjax.contacts import hertz
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import quaternion as quat
 from bpmjax.core.errors import Error
+from bpmjax.core.safemath import safe_norm
 from bpmjax.core.model import Measure, State
 
 
@@ -64,6 +66,8 @@ class InternalLoads(NamedTuple):
     contact: Any  # contacts.ContactState (updated tangential history), None without contacts
     wall_force: Any  # (W,3) N, reaction on each wall; (0,3) without walls
     error: Any  # () int32 error bits set by the stages (Error.NEIGHBOUR_OVERFLOW), 0 without contacts
+    # contact_stage.Dissipation of the contacts (Spec.blast with contacts: the energy balance books it); else None
+    dissipation: Any = None
 
 
 class Loads(NamedTuple):
@@ -103,10 +107,13 @@ def internal_loads(model, params, state, position, quaternion, velocity, angular
         return InternalLoads(force, torque, damage, e_beam, zero, state.contact, jnp.zeros((spec.n_walls, 3), dtype), 0)
     with jax.named_scope("contacts"):
         mass, _ = particle_mass(params, topo)
-        fc, tc, cstate, e_c, reaction, err = contact_stage.loads(
-            model, params, state.contact, state.wall_position, position, velocity, angular_velocity, mass, damage
+        # the dissipative parts only where a balance books them (the blast): no other scene traces them
+        fc, tc, cstate, e_c, reaction, err, *diss = contact_stage.loads(
+            model, params, state.contact, state.wall_position, position, velocity, angular_velocity, mass, damage,
+            dissipation=spec.blast is not None,
         )
-        return InternalLoads(force + fc, torque + tc, damage, e_beam, e_c, cstate, reaction, err)
+        return InternalLoads(force + fc, torque + tc, damage, e_beam, e_c, cstate, reaction, err,
+                             diss[0] if diss else None)
 
 
 def _applied_loads(spec, params, topo, mass, position):
@@ -304,6 +311,10 @@ def step(model, params, state):
         w_new = w + (0.5 * dt) * torque / inertia[:, None] if spec.rotation else w
         v_new, w_new = _prescribe(spec, params, topo, v_new, w_new)
         blast_state = state.blast
+        # the full-step velocities the blast's dissipation is taken at (before the new flyrock is frozen;
+        # flyrock frozen before this step stands still)
+        v_power = v_new if frozen is None else jnp.where(frozen, 0.0, v_new)
+        w_power = w_new if frozen is None else jnp.where(frozen, 0.0, w_new)
         if frozen is not None:
             now = state.blast.frozen | blastload.outside(params.blast, x)
             new_frozen = now & ~state.blast.frozen
@@ -317,12 +328,21 @@ def step(model, params, state):
             v_new, w_new = jnp.where(now[:, None], 0.0, v_new), jnp.where(now[:, None], 0.0, w_new)
 
     with jax.named_scope("energy"):
-        # energy bookkeeping (midpoint rule, v and w at the half step); contact damping is not
-        # book-kept (the host's energy check only flags growth, see host/runner.py)
-        power_damp = jnp.sum(tot.damping_force * v) + (jnp.sum(tot.damping_torque * w) if spec.rotation else 0.0)
+        # energy bookkeeping (midpoint rule, v and w at the half step); contact damping is book-kept only
+        # for the blast (_blast_sinks; the host's energy check only flags growth, see host/runner.py).
+        # The blast takes every load's work at the full-step velocities instead: a load F evaluated at
+        # step n+1 changes the kinetic energy at the half steps by exactly dt F . v_{n+1} (velocity Verlet's
+        # two half kicks), so its balance closes to the scheme's O(dt^2) (tests/test_blast_energy.py); the
+        # midpoint and half-step velocities are off by O(dt) in the work of a load that does not vanish.
+        v_mid = 0.5 * (v + v_new)
+        if spec.blast is not None:
+            v_damp, w_damp, v_app, w_app = v_power, w_power, v_power, w_power
+        else:
+            v_damp, w_damp, v_app, w_app = v, w, v_mid, 0.5 * (w + w_new)
+        power_damp = jnp.sum(tot.damping_force * v_damp) + (
+            jnp.sum(tot.damping_torque * w_damp) if spec.rotation else 0.0)
         dissipated = state.dissipated - dt * power_damp
         # work of the constraints (reaction on held particles) and of applied loads
-        v_mid = 0.5 * (v + v_new)
         p_ext = jnp.zeros((), x.dtype)
         if spec.n_groups > 0:
             fixed, vset, wset = _constraint_masks(spec, topo)
@@ -332,17 +352,22 @@ def step(model, params, state):
             p_ext = p_ext - jnp.sum(jnp.where(held_v, force * v_mid, 0.0))
             p_ext = p_ext - jnp.sum(jnp.where(held_w, torque * w_new, 0.0))
         if tot.applied_force is not None:
-            p_ext = p_ext + jnp.sum(tot.applied_force * v_mid)
+            p_ext = p_ext + jnp.sum(tot.applied_force * v_app)
         if tot.applied_torque is not None and spec.rotation:
-            p_ext = p_ext + jnp.sum(tot.applied_torque * 0.5 * (w + w_new))
+            p_ext = p_ext + jnp.sum(tot.applied_torque * w_app)
         external_work = state.external_work + dt * p_ext
         if spec.blast is not None:
             # the parts of the blast loads, book-kept apart (they are in external_work and dissipated too)
             if tot.pressure_force is not None:
                 blast_state = blast_state._replace(
-                    pressure_work=blast_state.pressure_work + dt * jnp.sum(tot.pressure_force * v_mid))
+                    pressure_work=blast_state.pressure_work + dt * jnp.sum(tot.pressure_force * v_app))
             if tot.dashpot_force is not None:
-                blast_state = blast_state._replace(absorbed=blast_state.absorbed - dt * jnp.sum(tot.dashpot_force * v))
+                blast_state = blast_state._replace(
+                    absorbed=blast_state.absorbed - dt * jnp.sum(tot.dashpot_force * v_damp))
+            blast_state, p_contact = _blast_sinks(model, params, state, blast_state, inner, x, q, v_power, w_power)
+            # what this step's loads booked, net: the kinetic energy at step n+1 has only the first of the two
+            # half kicks of its loads, so the balance at this state takes half of it back (energy_balance)
+            blast_state = blast_state._replace(last_step_work=dt * (p_ext + power_damp + p_contact))
 
     finite = jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(v_new))
     error = state.error | jnp.where(finite, 0, int(Error.NAN)).astype(jnp.int32) | inner.error
@@ -379,6 +404,73 @@ def step(model, params, state):
             error=error,
         )
     return new, measure
+
+
+def _blast_sinks(model, params, state, blast_state, inner, x, q, v_power, w_power):
+    """The blast's energy sinks of one step, added to ``blast_state``: contact dissipation and broken beams;
+    returns (blast_state, the power of the viscous contact forces on the particles and walls).
+
+    * contacts: the work of the viscous contact forces, -dt (F_d . v + T_d . w) over the spheres (and
+      -dt F_d . v_wall over the walls), at the full-step velocities: by velocity Verlet's kicks a load F
+      evaluated at step n+1 changes the kinetic energy at the half steps by exactly dt F . v_{n+1}; plus the
+      energy the Coulomb cap took out of the tangential springs (``bpmjax.contacts.hertz``); apart, the
+      energy the tangential springs lost without work (``contact_unworked``).
+    * broken beams: (w_before - w_after) U of the beams whose damage grew in this evaluation, U the mean of
+      the beam energy at the last configuration (x_n) and this one (x_{n+1}): the kinetic energy the beam
+      gave in this step is the half kick of its load at x_n, about half the energy change between the two,
+      so the mean is what it still held.  Evaluated (``lax.cond``) only at the steps where a beam broke;
+      there too the Hertz energy a broken beam's overlapping pair starts its contact with (it appears with no
+      work done: booked as gained in ``contact_unworked``).
+    """
+    spec, topo = model.spec, model.topology
+    dt = params.dt
+    dtype = x.dtype
+    power = jnp.zeros((), dtype)
+    if inner.dissipation is not None:
+        d = inner.dissipation
+        power = jnp.sum(d.damping_force * v_power)
+        if spec.rotation:
+            power = power + jnp.sum(d.damping_torque * w_power)
+        if spec.n_walls:
+            power = power + jnp.sum(d.damping_reaction * params.walls.velocity.astype(dtype))
+        blast_state = blast_state._replace(contact_dissipated=blast_state.contact_dissipated - dt * power + d.slip,
+                                           contact_unworked=blast_state.contact_unworked + d.unworked)
+    if spec.n_beams and spec.breakage != "off":
+        before, after = state.damage, inner.damage
+
+        def released(_):
+            e = 0.0
+            for pos, quat_ in ((state.position, state.quaternion), (x, q)):
+                e = e + beams.released_energy(spec, params, topo, pos, quat_, before, after)
+                if spec.volumetric:
+                    w0 = 1.0 - beams.effective_damage(spec, before)
+                    w1 = 1.0 - beams.effective_damage(spec, after)
+                    e = e + volumetric.energy(params, topo, pos, w0) - volumetric.energy(params, topo, pos, w1)
+            return (0.5 * e).astype(dtype)
+
+        def created(_):
+            # a broken beam's pair is a contact from this step on: the Hertz energy it starts with, if its
+            # spheres overlap, appears with no work done (booked as gained: negative contact_unworked)
+            i, j = topo.beam_i, topo.beam_j
+            opened = (before < 0.5) & (after >= 0.5)  # the contact stage's rule for a candidate
+            overlap = topo.radius[i] + topo.radius[j] - safe_norm(x[j] - x[i])
+            cp = params.contact
+            ends = [jnp.broadcast_to(jnp.asarray(value).astype(dtype), topo.radius.shape)
+                    for value in (cp.youngs_modulus, cp.poisson)]
+            e_star, _ = hertz.effective_moduli(ends[0][i], ends[1][i], ends[0][j], ends[1][j])
+            r_star = topo.radius[i] * topo.radius[j] / (topo.radius[i] + topo.radius[j])
+            delta = jnp.where(opened & (overlap > 0), overlap, 0.0)
+            return jnp.sum((8.0 / 15.0) * e_star * jnp.sqrt(r_star) * delta**2.5)
+
+        def sinks(_):
+            return released(None), (created(None) if inner.dissipation is not None else jnp.zeros((), dtype))
+
+        e_broken, e_created = jax.lax.cond(jnp.any(after != before), sinks,
+                                           lambda _: (jnp.zeros((), dtype), jnp.zeros((), dtype)), None)
+        blast_state = blast_state._replace(beam_broken=blast_state.beam_broken + e_broken)
+        if inner.dissipation is not None:
+            blast_state = blast_state._replace(contact_unworked=blast_state.contact_unworked - e_created)
+    return blast_state, power
 
 
 # ---------------------------------------------------------------- scans

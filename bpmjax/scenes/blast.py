@@ -851,9 +851,15 @@ def energy_balance(setup: BlastSetup, state, contact_energy: float) -> dict:
     """The energy balance (J) at ``state``, everything from t = 0.
 
     In: the pressure's work, and the work of gravity and the support forces (``other_work``).  Out: kinetic,
-    beam strain, contact, absorbed by the dashpots, carried off by the frozen flyrock, other dissipation
-    (damping).  closing_error = in - out: it holds the strain energy the broken beams took with them and the
-    contact damping (neither is book-kept), and the time integration's error."""
+    beam strain, contact (stored), absorbed by the dashpots, carried off by the frozen flyrock, other dissipation
+    (damping), dissipated in the contacts (viscous and Coulomb slip), the strain energy the beams held when
+    they broke, and what the tangential contact springs lost without work (``contact_unworked_j``: their energy
+    1/2 S_t |xi|^2 follows the overlap through S_t, is projected when the contact plane turns and is cut when
+    a contact opens; negative where they gained, the contact law's own non-conservation).  Every term is
+    measured on its own (``bpmjax.core.engine``), so closing_error = in - out is a check: what is left is the
+    time integration's error, O(dt^2) (docs/blast.md, tests/test_blast_energy.py).  The works are sums of
+    dt F . v over the steps; half of the last step's is taken back (the state's kinetic energy holds only the
+    first half kick of its loads)."""
     e = {k: float(v) for k, v in engine.energies(setup.model, setup.params, state).items()}
     bs = state.blast
     pressure = float(bs.pressure_work)
@@ -861,11 +867,18 @@ def energy_balance(setup: BlastSetup, state, contact_energy: float) -> dict:
     other = float(state.external_work) - pressure
     frozen = float(bs.frozen_kinetic)
     other_diss = float(state.dissipated) - absorbed
-    out = e["kinetic"] + e["beam"] + contact_energy + absorbed + frozen + other_diss
-    closing = pressure + other - out
+    contact_diss = float(bs.contact_dissipated)
+    broken = float(bs.beam_broken)
+    unworked = float(bs.contact_unworked)
+    out = (e["kinetic"] + e["beam"] + contact_energy + absorbed + frozen + other_diss + contact_diss + broken
+           + unworked)
+    # the works are booked as dt F_k . v_k; the kinetic energy at this state holds only the first half kick
+    # of the last step's loads: half of what they booked is not in it yet (engine.step, BlastState)
+    closing = pressure + other - out - 0.5 * float(bs.last_step_work)
     return {"pressure_work_j": pressure, "other_work_j": other, "kinetic_j": e["kinetic"], "beam_strain_j": e["beam"],
             "contact_j": contact_energy, "absorbed_boundaries_j": absorbed, "flyrock_frozen_kinetic_j": frozen,
-            "other_dissipated_j": other_diss, "closing_error_j": closing,
+            "other_dissipated_j": other_diss, "contact_dissipated_j": contact_diss, "beam_broken_j": broken,
+            "contact_unworked_j": unworked, "closing_error_j": closing,
             "closing_error_fraction": closing / pressure if pressure > 0 else float("nan")}
 
 
