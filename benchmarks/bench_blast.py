@@ -38,6 +38,18 @@ ERROR_VARIANTS = (("float32", 0.25), ("float32", 0.5), ("float32", 0.8),
 REFERENCE = ("float64", 0.1)
 
 
+def beam_kernel() -> str:
+    """Which beam-load kernel the step uses: the native CPU kernel (bpmjax.native) or the pure-JAX closed form."""
+    try:
+        from bpmjax import native
+    except ImportError:
+        return "pure JAX (no bpmjax.native)"
+    try:
+        return "native" if native.available() else f"pure JAX ({native.unavailable_reason()})"
+    except Exception as e:  # noqa: BLE001 (a report, not a decision)
+        return f"unknown ({e})"
+
+
 def load_avg() -> list:
     """(1, 5, 15 min) load average now."""
     return [round(v, 2) for v in os.getloadavg()]
@@ -124,9 +136,10 @@ def part_cost(args, jax, engine, blast) -> dict:
         "estimated_seconds_to_0_8ms_extrapolated": per_step / row["particles"] * PAPER_SPHERES * 0.8e-3 / setup.dt,
         "estimated_seconds_to_20ms_extrapolated": per_step / row["particles"] * PAPER_SPHERES * steps_20ms,
         "note": "extrapolated, not measured: the cost per particle-step of this block times the paper's spheres, at "
-                "this block's dt; the scaling part (blast_scaling.json) measures the paper size itself",
+                "this block's dt; the scaling part (blast_scaling.json) measures larger blocks, and the paper size itself "
+                "with --sizes ...,paper",
     }
-    payload = {"benchmark": "blast", "tiny": bool(args.tiny), "machine": machine_info(), "load_before": load0,
+    payload = {"benchmark": "blast", "tiny": bool(args.tiny), "machine": machine_info(), "beam_kernel": beam_kernel(), "load_before": load0,
                "load_after": load_avg(), "row": row, "paper": paper,
                "units": "seconds s, us microseconds, dt_s s, load averages (1, 5, 15 min)"}
     path = write_json("blast", payload, args.out)
@@ -158,7 +171,7 @@ def part_scaling(args, jax, engine, blast) -> dict:
     else:
         sizes = args.sizes.split(",")
     rows = []
-    payload = {"benchmark": "blast_scaling", "tiny": bool(args.tiny), "machine": machine_info(),
+    payload = {"benchmark": "blast_scaling", "tiny": bool(args.tiny), "machine": machine_info(), "beam_kernel": beam_kernel(),
                "load_before": load_avg(), "rows": rows,
                "units": "seconds s, us microseconds, dt_s s, rss MiB, load averages (1, 5, 15 min)"}
     for size in sizes:
@@ -231,7 +244,7 @@ def part_error(args, jax, engine, blast) -> dict:
         reference = REFERENCE
     spec = blast.load_specimen(make(*reference))
     rows = []
-    payload = {"benchmark": "blast_speed_error", "tiny": bool(args.tiny), "machine": machine_info(),
+    payload = {"benchmark": "blast_speed_error", "tiny": bool(args.tiny), "machine": machine_info(), "beam_kernel": beam_kernel(),
                "load_before": load_avg(), "times_s": list(times), "reference": {"precision": reference[0],
                                                                                "dt_safety": reference[1]},
                "rows": rows, "units": "wall_seconds s (the run, not the build), dt_s s, x50 mm, broken fractions "
