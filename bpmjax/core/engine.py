@@ -336,9 +336,9 @@ def step(model, params, state):
         # midpoint and half-step velocities are off by O(dt) in the work of a load that does not vanish.
         v_mid = 0.5 * (v + v_new)
         if spec.blast is not None:
-            v_damp, w_damp, v_app, w_app = v_power, w_power, v_power, w_power
+            v_damp, w_damp, v_app = v_power, w_power, v_power
         else:
-            v_damp, w_damp, v_app, w_app = v, w, v_mid, 0.5 * (w + w_new)
+            v_damp, w_damp, v_app = v, w, v_mid
         power_damp = jnp.sum(tot.damping_force * v_damp) + (
             jnp.sum(tot.damping_torque * w_damp) if spec.rotation else 0.0)
         dissipated = state.dissipated - dt * power_damp
@@ -354,6 +354,7 @@ def step(model, params, state):
         if tot.applied_force is not None:
             p_ext = p_ext + jnp.sum(tot.applied_force * v_app)
         if tot.applied_torque is not None and spec.rotation:
+            w_app = w_power if spec.blast is not None else 0.5 * (w + w_new)
             p_ext = p_ext + jnp.sum(tot.applied_torque * w_app)
         external_work = state.external_work + dt * p_ext
         if spec.blast is not None:
@@ -462,13 +463,15 @@ def _blast_sinks(model, params, state, blast_state, inner, x, q, v_power, w_powe
             delta = jnp.where(opened & (overlap > 0), overlap, 0.0)
             return jnp.sum((8.0 / 15.0) * e_star * jnp.sqrt(r_star) * delta**2.5)
 
+        pair_contacts = spec.contacts is not None and spec.contacts.neighbours is not None
+
         def sinks(_):
-            return released(None), (created(None) if inner.dissipation is not None else jnp.zeros((), dtype))
+            return released(None), (created(None) if pair_contacts else jnp.zeros((), dtype))
 
         e_broken, e_created = jax.lax.cond(jnp.any(after != before), sinks,
                                            lambda _: (jnp.zeros((), dtype), jnp.zeros((), dtype)), None)
         blast_state = blast_state._replace(beam_broken=blast_state.beam_broken + e_broken)
-        if inner.dissipation is not None:
+        if pair_contacts:
             blast_state = blast_state._replace(contact_unworked=blast_state.contact_unworked - e_created)
     return blast_state, power
 
