@@ -187,10 +187,13 @@ def test_blast_run_energy_balance_and_outputs(tiny_run, tiny):
     e = s["energy"]
     assert e["pressure_work_j"] > 0
     assert e["absorbed_boundaries_j"] > 0
-    # the closing error holds what is not book-kept: the strain energy broken beams take with them and the
-    # contact damping (restitution 0.5) of the crushed zone; both are losses, so it lies between 0 and the work
-    # put in (measured on this block: 48 % of the pressure's work; on the default block 96 %: docs/blast.md)
-    assert 0.0 < e["closing_error_j"] < e["pressure_work_j"] + e["other_work_j"]
+    # every sink is book-kept (tests/test_blast_energy.py checks the balance's O(dt^2) convergence): what is
+    # left is velocity Verlet's energy error, at most (omega_max dt)^2 / 4 of the energy put in, with
+    # omega_max dt = 2 dt / dt_crit = 2 dt_safety; before the contact dissipation and the broken beams'
+    # energy were booked it was 48 % of the pressure's work on this block, which this bound rejects
+    assert e["contact_dissipated_j"] > 0 and e["beam_broken_j"] > 0
+    safety = tiny.dt / tiny.critical_time_step["critical"]
+    assert abs(e["closing_error_j"]) < safety**2 * (e["pressure_work_j"] + e["other_work_j"])
     for name in blast.OUTPUTS:
         assert os.path.exists(out / name), name
     with open(out / "fragments.csv") as fh:
