@@ -177,6 +177,19 @@ def _per_pair(value, i, j, dtype):
     return value[i], value[j]
 
 
+def pair_normal_energy(params: ContactParams, radii, i, j, distance, mask):
+    """(P,) J: the Hertz normal energy 8/15 E* sqrt(R*) delta^2.5 of the sphere pairs (i, j) at centre
+    ``distance`` (m), zero where ``mask`` is false or the spheres do not overlap (the law's own energy,
+    for a pair that becomes a contact already overlapping)."""
+    dtype = radii.dtype
+    e_i, e_j = _per_pair(params.youngs_modulus, i, j, dtype)
+    nu_i, nu_j = _per_pair(params.poisson, i, j, dtype)
+    e_star, _ = effective_moduli(e_i, nu_i, e_j, nu_j)
+    r_star = radii[i] * radii[j] / (radii[i] + radii[j])
+    delta = jnp.where(mask, jnp.maximum(radii[i] + radii[j] - distance, 0.0), 0.0)
+    return (8.0 / 15.0) * e_star * jnp.sqrt(r_star) * delta**2.5
+
+
 def contact_forces(pairs, pair_active, x, v, w, radii, mass, history,
                    params: ContactParams, dt, dissipation: bool = False):
     """Particle-particle Hertz-Mindlin loads over a pair list.

@@ -454,14 +454,8 @@ def _blast_sinks(model, params, state, blast_state, inner, x, q, v_power, w_powe
             # spheres overlap, appears with no work done (booked as gained: negative contact_unworked)
             i, j = topo.beam_i, topo.beam_j
             opened = (before < 0.5) & (after >= 0.5)  # the contact stage's rule for a candidate
-            overlap = topo.radius[i] + topo.radius[j] - safe_norm(x[j] - x[i])
-            cp = params.contact
-            ends = [jnp.broadcast_to(jnp.asarray(value).astype(dtype), topo.radius.shape)
-                    for value in (cp.youngs_modulus, cp.poisson)]
-            e_star, _ = hertz.effective_moduli(ends[0][i], ends[1][i], ends[0][j], ends[1][j])
-            r_star = topo.radius[i] * topo.radius[j] / (topo.radius[i] + topo.radius[j])
-            delta = jnp.where(opened & (overlap > 0), overlap, 0.0)
-            return jnp.sum((8.0 / 15.0) * e_star * jnp.sqrt(r_star) * delta**2.5)
+            return jnp.sum(hertz.pair_normal_energy(params.contact, topo.radius.astype(dtype), i, j,
+                                                    safe_norm(x[j] - x[i]), opened))
 
         pair_contacts = spec.contacts is not None and spec.contacts.neighbours is not None
 
