@@ -232,7 +232,9 @@ def critical_time_step(model, params, state):
     S_n = 2 E* sqrt(R* delta_max), at the Hertz maximum overlap delta_max of an
     impact at ``max_speed``, and (b) the Hertz contact time of that impact divided
     by ``steps_per_contact`` (so the fastest collision is resolved).  Evaluated for
-    the smallest sphere against its twin and against the stiffest wall.
+    the smallest sphere against its twin and against the stiffest wall, at the smallest density (a lighter
+    sphere has the higher contact frequency, omega ~ m^-0.4 at a given impact speed, and the shorter Hertz
+    time, ~ m^0.4: the binding case where densities differ, as between a blast's layers).
     """
     spec = model.spec
     if spec.contacts is None and not spec.n_walls:
@@ -240,7 +242,7 @@ def critical_time_step(model, params, state):
     cspec = spec.contacts
     topo = model.topology
     r = float(np.min(np.asarray(topo.radius)))
-    rho = float(np.max(np.asarray(params.density)))
+    rho = float(np.min(np.asarray(params.density)))
     m = rho * 4.0 / 3.0 * np.pi * r**3
     cp = params.contact
     E, nu = float(np.max(np.asarray(cp.youngs_modulus))), float(np.min(np.asarray(cp.poisson)))

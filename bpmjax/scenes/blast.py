@@ -47,7 +47,7 @@ Contacts per layer: ``[[layers]] contact_youngs_modulus``, ``contact_poisson``, 
 ``friction`` (falling back to ``[contacts]``) fill per-particle contact parameters from each particle's
 layer (:func:`contact_values`); a pair across an interface combines them by ``bpmjax.contacts.hertz``
 (E*, G*; restitution and friction averaged); the contact step is the lightest sphere's
-(:func:`lightest_contact_time_step`).
+(``bpmjax.contacts.stage.critical_time_step`` takes the smallest density).
 """
 from __future__ import annotations
 
@@ -523,19 +523,6 @@ def contact_values(cfg: BlastConfig, tags) -> dict:
     return contacts
 
 
-def lightest_contact_time_step(model, params, state) -> float | None:
-    """The contact limit (s) of ``bpmjax.contacts.stage.critical_time_step`` for the lightest sphere: the
-    smallest radius at the smallest layer density, with the largest contact modulus and smallest Poisson's
-    ratio of any particle.  A lighter sphere has the higher contact frequency (omega ~ m^-0.4 at a given
-    impact speed) and the shorter Hertz time (~ m^0.4), so this is the binding case; None without contacts."""
-    from bpmjax.contacts import stage  # noqa: PLC0415
-
-    if model.spec.contacts is None:
-        return None
-    density = np.asarray(params.density)
-    return stage.critical_time_step(model, params._replace(density=density * 0 + density.min()), state)
-
-
 def _dashpot_stability(c_max_over_m: float, dt_crit: float) -> float:
     """Factor (<= 1) on the critical step of velocity Verlet for a dashpot c/m on the fastest mode:
     the damped oscillator's explicit limit dt <= (2 / omega)(sqrt(1 + zeta^2) - zeta), zeta = c / (2 m omega),
@@ -597,17 +584,8 @@ def build_blast(cfg: BlastConfig, specimen: Specimen | None = None, specimen_pat
     bp = BlastParams(*(jnp.asarray(v) for v in bp))
     bspec = BlastSpec(pulse="table" if pu["table"] is not None else "exponential", dashpots=dashpots, flight=True)
     model = dataclasses.replace(model, spec=dataclasses.replace(model.spec, blast=bspec))
-    crit = dict(b.critical_time_step)
+    crit = dict(b.critical_time_step)  # its contact limit is the lightest sphere's (contacts.stage)
     dt = b.dt
-    lightest = lightest_contact_time_step(model, params, b.state)
-    if lightest is not None and lightest < crit.get("contacts", math.inf):
-        crit["contacts"] = lightest
-        crit["critical"] = min(crit["critical"], lightest)
-        if cfg["simulation"]["dt"] == "auto":
-            dt = min(dt, cfg["simulation"]["dt_safety"] * crit["critical"])
-        elif dt > crit["critical"]:
-            raise SceneError(f"{cfg.path}: [simulation] dt: {dt:.4g} s is above the contacts' critical step for the "
-                             f"lightest sphere, {crit['critical']:.4g} s; give a smaller dt or \"auto\"")
     if dashpots:
         c_over_m = float(np.max(np.linalg.eigvalsh(matrix).max(axis=1) / mass))
         factor = _dashpot_stability(c_over_m, crit["critical"])
