@@ -28,7 +28,7 @@ TIMEOUT_S = 600  # per script; a hang, not a slow machine, should trip it
 
 # tiny runs that cannot be made short: each compiles several models, a gradient or runs an external code
 SLOW = {
-    "bench_calibrate": "a calibration: several hard UCS runs and a gradient iteration",
+    "bench_calibrate": "a calibration and the other methods' runs (several hard UCS runs; 430 s tiny at load ~14)",
     "bench_contact_stage": "compiles 6 engine steps (3 cases x 2 precisions)",
     "bench_gradient": "compiles reverse-mode gradients through rollouts (tens of seconds each)",
     "bench_lammps": "runs LAMMPS as well, in subprocesses",
