@@ -235,8 +235,16 @@ def _primitives(model, params, state):
     names = set()
 
     def walk(j):
+        platform = set()  # outputs of platform_index: the cond they select is jax.lax.platform_dependent's
         for eqn in j.eqns:
-            names.add(eqn.primitive.name)
+            name = eqn.primitive.name
+            if name == "platform_index":
+                platform.update(eqn.outvars)
+            elif name == "cond" and eqn.invars[0] in platform:
+                # the beam stage's choice of its CPU kernel (bpmjax.core.beams.loads): resolved when the program
+                # is lowered for its device, no branch at run time
+                name = "platform_cond"
+            names.add(name)
             for v in eqn.params.values():
                 for sub in v if isinstance(v, (tuple, list)) else (v,):
                     inner = getattr(sub, "jaxpr", None)  # ClosedJaxpr -> Jaxpr, or a Jaxpr's own eqns
