@@ -7,7 +7,7 @@ Parts, each in its own process with its own time budget, so that one slow or fai
 its budget and the others still report:
 
 * ``ucs_paper``: the seed article's UCS test (50 mm x 100 mm, ``bpmjax.scenes.ucs.PAPER_PRESET``, about
-  21,400 spheres, float32) run to failure, or for ``--ucs-budget`` seconds (default 200); the figures are the steps run, wall
+  21,400 spheres, float32) run to failure, or for ``--ucs-budget`` seconds (default 170); the figures are the steps run, wall
   seconds (compilation apart), microseconds per particle-step and nanoseconds per beam-step, and the
   summary (UCS, E) when the run completed, else the steps the run would still need at most (its strain
   limit) and the time that takes at the measured rate (marked as extrapolated);
@@ -15,7 +15,8 @@ its budget and the others still report:
   Hertz–Mindlin contacts with a neighbour list, two walls) and the beams-only step, float32 and float64;
 * ``sweep``: ``bench_sweep.py`` at batch sizes 1, 4, 16 and 64: sweep members per second against a loop of
   single runs;
-* ``blast``: not run, the blast scene does not exist yet (recorded as such).
+* ``blast``: ``bench_blast.py --part cost --steps 512``: the default blast block (4,769 spheres) during the pulse,
+  microseconds per particle-step and per beam-step, steps per second (``--tiny``: its 0.2 m block);
 
 ``gpu.json`` holds each part's figures (or its failure and the tail of its output), the device and the
 machine. ``--tiny``: a 242-sphere UCS test for 15 s, ``bench_scaling --tiny`` and ``bench_sweep --tiny``.
@@ -32,11 +33,11 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
 
-# seconds per part (full set): 200 s of the UCS run (its packing and compilation come on top, about a minute),
-# 100 s of the 400k-particle step (two precisions), 100 s of sweeps; gpu.sh stops everything at 8 minutes and
+# seconds per part (full set): 170 s of the UCS run (its packing and compilation come on top, about a minute),
+# 100 s of the 400k-particle step (two precisions), 60 s of the blast block, 100 s of sweeps; gpu.sh stops everything at 8 minutes and
 # gpu.json is rewritten after every part, so what finished is kept
-BUDGETS = {"ucs_paper": 200.0, "step_400k": 100.0, "sweep": 100.0}
-TINY_BUDGETS = {"ucs_paper": 15.0, "step_400k": 120.0, "sweep": 120.0}
+BUDGETS = {"ucs_paper": 170.0, "step_400k": 100.0, "blast": 60.0, "sweep": 100.0}
+TINY_BUDGETS = {"ucs_paper": 15.0, "step_400k": 120.0, "blast": 120.0, "sweep": 120.0}
 
 
 def ucs_child(budget: float, tiny: bool) -> dict:
@@ -124,7 +125,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--tiny", action="store_true", help="smoke run on CPU (small sizes, short budgets)")
     ap.add_argument("--out", default=os.path.join(HERE, "results", "gpu"), help="folder for gpu.json and the parts' files")
-    ap.add_argument("--ucs-budget", type=float, default=None, help="seconds of the UCS run (default 200; --tiny 15)")
+    ap.add_argument("--ucs-budget", type=float, default=None, help="seconds of the UCS run (default 170; --tiny 15)")
     ap.add_argument("--ucs-child", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.ucs_child:
@@ -167,6 +168,16 @@ def main(argv=None):
     print("  ", json.dumps(parts["step_400k"])[:400], flush=True)
     save()
 
+    blast_dir = os.path.join(args.out, "blast")
+    cmd = [py, os.path.join(HERE, "bench_blast.py"), "--part", "cost", "--out", blast_dir]
+    cmd += ["--tiny"] if args.tiny else ["--steps", "512"]
+    print(f"blast: {' '.join(cmd[1:])} ...", flush=True)
+    row, tail = run_part(cmd, budgets["blast"])
+    data = read_json(os.path.join(blast_dir, "blast.json"))
+    parts["blast"] = data if row is not None and data else {"failed": tail}
+    print("  ", json.dumps(parts["blast"])[:400], flush=True)
+    save()
+
     sweep_dir = os.path.join(args.out, "sweep")
     cmd = [py, os.path.join(HERE, "bench_sweep.py"), "--out", sweep_dir]
     cmd += ["--tiny"] if args.tiny else ["--batches", "1,4,16,64", "--repeats", "2"]
@@ -176,7 +187,6 @@ def main(argv=None):
     parts["sweep"] = read_json(os.path.join(sweep_dir, found[0])) if row is not None and found else {"failed": tail}
     print("  ", json.dumps(parts["sweep"])[:400], flush=True)
 
-    parts["blast"] = {"status": "not run: the blast scene does not exist yet"}
     path, payload = save()
     print(f"written: {path} ({payload['total_s']:.0f} s)")
     failed = [k for k, v in parts.items() if "failed" in v]
