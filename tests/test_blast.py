@@ -421,3 +421,26 @@ def test_bad_config_values_get_one_clear_message(text, key, what):
 def test_layers_must_add_up_to_the_block_height():
     with pytest.raises(SceneError, match=r"\[\[layers\]\] thickness: the layers add up to 0.5 m"):
         blast.load_config(text="[[layers]]\nthickness = 0.2\n[[layers]]\nthickness = 0.3\n")
+
+
+def test_axis_ray_casting_is_the_brute_force_one():
+    # the faces' k-d tree ray casting (first_hits_along_axis) against every ray tested on every sphere
+    # (first_hits): the same first sphere for every ray, hits and rays through gaps alike, in each direction
+    rng = np.random.default_rng(7)
+    n = 300  # sparse enough that every projection has gaps
+    centres = np.column_stack([rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n), rng.uniform(0.0, 0.05, n)])
+    radii = rng.uniform(0.004, 0.007, n)
+    for axis, sign in ((0, 1), (0, -1), (1, 1), (2, -1)):
+        u, v = [k for k in range(3) if k != axis]
+        origins = np.zeros((1500, 3))
+        origins[:, u] = rng.uniform(centres[:, u].min(), centres[:, u].max(), 1500)
+        origins[:, v] = rng.uniform(centres[:, v].min(), centres[:, v].max(), 1500)
+        origins[:, axis] = -1.0 if sign > 0 else 1.0
+        directions = np.zeros((1500, 3))
+        directions[:, axis] = sign
+        brute = blast.first_hits(origins, directions, centres, radii)
+        fast = blast.first_hits_along_axis(origins, axis, sign, centres, radii)
+        np.testing.assert_array_equal(fast, brute)
+        # both kinds of ray occur: some pass through gaps (no sphere within its radius of the ray)
+        d = np.hypot(centres[None, :, u] - origins[:, None, u], centres[None, :, v] - origins[:, None, v])
+        assert 0 < np.sum(~np.any(d < radii[None, :], axis=1)) < 1500

@@ -368,6 +368,54 @@ def first_hits(origins, directions, centres, radii, chunk: int = 1024) -> np.nda
     return out
 
 
+def first_hits_along_axis(origins, axis: int, sign: int, centres, radii) -> np.ndarray:
+    """:func:`first_hits` for rays along one coordinate axis (direction ``sign`` x e_axis, all starting on the
+    same side of every centre): the same answer, from a k-d tree over the centres' other two coordinates
+    instead of every ray against every sphere (the faces of the paper-size block cast ~10^5 rays each at
+    ~10^4-10^5 spheres, which took tens of minutes).  A ray meets sphere i iff its distance d_i to the
+    centre's projection is below r_i, so only spheres within r_max of it are candidates; a ray through a
+    gap takes the smallest gap d_i - r_i, which lies within d_1 + r_max - r_min of the ray (d_1 the
+    nearest centre), searched for those rays alone."""
+    from scipy.spatial import cKDTree  # noqa: PLC0415
+
+    o, c, r = np.asarray(origins, float), np.asarray(centres, float), np.asarray(radii, float)
+    uv = [k for k in range(3) if k != axis]
+    tree = cKDTree(c[:, uv])
+    q = o[:, uv]
+
+    def best(lists, key):
+        """Per ray, the candidate with the smallest key(ray, candidate) (-1 where none is finite)."""
+        lens = np.fromiter((len(x) for x in lists), np.int64, len(lists))
+        out = np.full(len(lists), -1, np.int64)
+        if not lens.sum():
+            return out
+        ray = np.repeat(np.arange(len(lists)), lens)
+        cand = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
+        k = key(ray, cand)
+        order = np.lexsort((cand, k, ray))  # ties: the lower index, as argmin does
+        ray, cand, k = ray[order], cand[order], k[order]
+        first = np.r_[True, ray[1:] != ray[:-1]]
+        out[ray[first]] = np.where(np.isfinite(k[first]), cand[first], -1)
+        return out
+
+    def d2_of(ray, cand):
+        return np.sum((c[cand][:, uv] - q[ray]) ** 2, axis=1)
+
+    def hit_distance(ray, cand):
+        d2 = d2_of(ray, cand)
+        along = sign * (c[cand, axis] - o[ray, axis])  # distance to the centre's projection on the ray
+        return np.where(d2 < r[cand] ** 2, along - np.sqrt(np.maximum(r[cand] ** 2 - d2, 0.0)), np.inf)
+
+    out = best(tree.query_ball_point(q, float(r.max())), hit_distance)
+    miss = np.nonzero(out < 0)[0]
+    if len(miss):
+        d1, _ = tree.query(q[miss])
+        reach = d1 + float(r.max() - r.min()) + 1e-12 * (1.0 + d1)
+        out[miss] = best(tree.query_ball_point(q[miss], reach),
+                         lambda ray, cand: np.sqrt(d2_of(miss[ray], cand)) - r[cand])
+    return out
+
+
 def wall_shares(positions, radii, center, radius, z_low, z_high, patch=None) -> np.ndarray:
     """(N,) m^2: each sphere's share of the cylindrical wall of ``radius`` m about the vertical axis at
     ``center`` (x, y) m between heights ``z_low`` and ``z_high`` m (ray casting, module docstring).
@@ -421,7 +469,7 @@ def face_shares(positions, radii, size, patch=None) -> dict:
         dirs = np.zeros_like(origins)
         dirs[:, axis] = -sign
         shares = np.zeros(len(x))
-        hit = near[first_hits(origins, dirs, x[near], r[near])]
+        hit = near[first_hits_along_axis(origins, axis, -sign, x[near], r[near])]
         np.add.at(shares, hit, (hi[u] - lo[u]) * (hi[v] - lo[v]) / (n_u * n_v))
         out[name] = shares
     return out
