@@ -47,6 +47,29 @@ def _free_dofs(model):
     return free_t, free_r
 
 
+@jax.jit
+def _scaled_hvp(model, params, x0, q0, damage, s, vec):
+    """s * H (s * vec), H the Hessian of the bond energy (beams and the volumetric term) in the particles'
+    displacements and rotation vectors at (x0, q0).  The model and the state are arguments, not constants
+    closed over: at the paper's 1.7 million beams XLA spent minutes constant-folding gathers of a closure's
+    arrays, and one compiled program now serves every call of the same shapes (a calibration's candidates)."""
+    spec, topo = model.spec, model.topology
+    n = spec.n_particles
+    weight = 1.0 - beams.effective_damage(spec, damage)
+    sec = beams.section(params, topo)
+
+    def energy(z):
+        dx = z[: 3 * n].reshape(n, 3)
+        dr = z[3 * n :].reshape(n, 3)
+        kin = beams.kinematics(topo, x0 + dx, q0, dr)
+        e = jnp.sum(weight * beams.energies(sec, topo, kin))
+        if spec.volumetric:  # its stiffness adds to the beams' (the step must stay below the joint limit)
+            e = e + volumetric.energy(params, topo, x0 + dx, weight)
+        return e
+
+    return s * jax.jvp(jax.grad(energy), (jnp.zeros(6 * n, x0.dtype),), (s * vec,))[1]
+
+
 def beam_critical_time_step(model, params, state, tol: float = 1e-6) -> float:
     """2/omega_max of the beam network (s), the volumetric term included when the spec has it; inf when
     no beam can vibrate."""
@@ -65,30 +88,11 @@ def beam_critical_time_step(model, params, state, tol: float = 1e-6) -> float:
     if not np.any(inv_sqrt):
         return float("inf")
     dtype = state.position.dtype
-    x0, q0 = state.position, state.quaternion
-    weight = 1.0 - beams.effective_damage(spec, state.damage)
-    sec = beams.section(params, topo)
-
-    def energy(z):
-        dx = z[: 3 * n].reshape(n, 3)
-        dr = z[3 * n :].reshape(n, 3)
-        kin = beams.kinematics(topo, x0 + dx, q0, dr)
-        e = jnp.sum(weight * beams.energies(sec, topo, kin))
-        if spec.volumetric:  # its stiffness adds to the beams' (the step must stay below the joint limit)
-            e = e + volumetric.energy(params, topo, x0 + dx, weight)
-        return e
-
-    grad = jax.grad(energy)
-
-    @jax.jit
-    def hvp(vec):
-        return jax.jvp(grad, (jnp.zeros(6 * n, dtype),), (vec,))[1]
-
     s = jnp.asarray(inv_sqrt, dtype)
 
     def matvec(v):
         v = jnp.asarray(np.ravel(v), dtype)
-        return np.asarray(s * hvp(s * v), np.float64)
+        return np.asarray(_scaled_hvp(model, params, state.position, state.quaternion, state.damage, s, v), np.float64)
 
     op = LinearOperator((6 * n, 6 * n), matvec=matvec, dtype=np.float64)
     if 6 * n <= 12:
