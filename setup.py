@@ -4,7 +4,8 @@ Everything else is in pyproject.toml.  The kernel is an optional extension: wher
 (no C++ compiler, no XLA FFI headers) the install goes on without it and ``beams.loads`` uses the
 pure-JAX closed form (``bpmjax.native.available()`` says which).  The XLA FFI headers come from the
 jax/jaxlib of the build environment (pyproject.toml's [build-system] requires jax).  The library is
-loaded with ctypes, not imported: it has no Python module init and links against no Python.
+loaded with ctypes; its Python module init is empty (only so that tools importing every module of the package
+can import it) and it links against no Python library.
 """
 import os
 

@@ -16,6 +16,10 @@
 // the tasks it puts on XLA's intra-op thread pool (threads - 1 of them); each worker adds into its
 // own (N, 6) buffer, summed at the end.  Batches (vmap, "expand_dims"): an operand's leading
 // dimension is the batch or 1 (shared by every member); the members run one after the other.
+// Python.h first (it sets feature macros the standard headers read): only for the empty module init at the end.
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -256,3 +260,14 @@ auto binding() {
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(BpmjaxBeamLoadsF32, impl<ffi::F32>, binding<ffi::F32>());
 XLA_FFI_DEFINE_HANDLER_SYMBOL(BpmjaxBeamLoadsF64, impl<ffi::F64>, binding<ffi::F64>());
+
+// An empty Python module, so that tools that import every module of the package (pkgutil.walk_packages,
+// pytest's and documentation tools' collection; tests/test_layout.py) can import this file, which they find by
+// its extension-module name.  bpmjax itself loads the library with ctypes (bpmjax/native/__init__.py) and never
+// uses the module.
+static struct PyModuleDef beam_loads_module = {
+    PyModuleDef_HEAD_INIT, "_beam_loads",
+    "The native beam-load kernel (XLA FFI handlers), loaded with ctypes by bpmjax.native; no Python API.", -1,
+    nullptr, nullptr, nullptr, nullptr, nullptr};
+
+PyMODINIT_FUNC PyInit__beam_loads(void) { return PyModule_Create(&beam_loads_module); }
