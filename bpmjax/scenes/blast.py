@@ -161,7 +161,7 @@ PAPER_PRESET = {
 }
 PAPER_LAYERS = [dict(layer, thickness=0.6) for layer in DEFAULT_LAYERS]  # the default's layers, 3x as thick
 
-OUTPUTS = ("summary.json", "fragments.csv", "broken.csv", "section.png", "broken.png", "flyrock.png", "run.h5",
+OUTPUTS = ("summary.json", "fragments.csv", "broken.csv", "section.png", "broken.png", "flyrock.png", "sizes.png", "run.h5",
            "run.xdmf")
 
 
@@ -1098,7 +1098,7 @@ def write_fragments(result: BlastResult, path: str) -> None:
 
 
 def write_outputs(result: BlastResult, out_dir: str) -> None:
-    """summary.json, fragments.csv, broken.csv, section.png, broken.png, flyrock.png."""
+    """summary.json, fragments.csv, broken.csv, section.png, broken.png, flyrock.png, sizes.png."""
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "summary.json"), result.summary)
     write_fragments(result, os.path.join(out_dir, "fragments.csv"))
@@ -1111,6 +1111,7 @@ def write_outputs(result: BlastResult, out_dir: str) -> None:
         plot_sections(result, os.path.join(out_dir, "section.png"))
         plot_broken(result, os.path.join(out_dir, "broken.png"))
         plot_flyrock_result(result, os.path.join(out_dir, "flyrock.png"))
+        plot_sizes(result, os.path.join(out_dir, "sizes.png"))
     except ImportError:  # matplotlib is an optional extra
         pass
 
@@ -1189,6 +1190,32 @@ def plot_broken(result: BlastResult, path: str) -> None:
     a.legend(fontsize=8, loc="upper left")
     a.set_title(f"broken beams per layer; {result.summary['particles']} particles, {result.summary['beams']} beams",
                 fontsize=9)
+    save_figure(fig, path)
+
+
+def plot_sizes(result: BlastResult, path: str) -> None:
+    """sizes.png: the cumulative mass passing against fragment size (equivalent-sphere diameter, mm, log axis) at
+    each output time, with its Rosin-Rammler fit P(x) = 1 - exp(-ln 2 (x / x50)^n) (:func:`rosin_rammler`) and x50
+    read on the curve (:func:`x50`)."""
+    fig, a = subplots(figsize=(7.5, 4.6))
+    for k, (t, table, _) in enumerate(result.fragments):
+        d, p = passing_curve(table["equivalent_diameter_mm"], table["mass_kg"])
+        color = f"C{k % 10}"
+        a.step(d, p, where="post", color=color,
+               label=f"t = {t * 1e3:.3g} ms: x50 {x50(table['equivalent_diameter_mm'], table['mass_kg']):.0f} mm")
+        rr = rosin_rammler(table["equivalent_diameter_mm"], table["mass_kg"])
+        if np.isfinite(rr["x50_mm"]):
+            xs = np.geomspace(max(float(d.min()), 1e-3), float(d.max()), 200)
+            a.plot(xs, 1.0 - np.exp(-math.log(2.0) * (xs / rr["x50_mm"]) ** rr["uniformity"]), color=color, ls=":",
+                   label=f"  Rosin-Rammler x50 {rr['x50_mm']:.0f} mm, n {rr['uniformity']:.2f}")
+    a.axhline(0.5, color="0.6", lw=0.6)
+    a.set_xscale("log")
+    a.set_xlabel("fragment size: equivalent-sphere diameter (mm)")
+    a.set_ylabel("cumulative mass fraction passing")
+    a.set_ylim(0.0, 1.02)
+    a.legend(fontsize=7, loc="upper left")
+    a.set_title(f"fragment sizes; {result.summary['particles']} particles (the largest fragment is the block's "
+                "remainder)", fontsize=9)
     save_figure(fig, path)
 
 
