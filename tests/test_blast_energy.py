@@ -63,6 +63,8 @@ def observed_order(e):
 
 def assert_closes_at_second_order(e, scale):
     """e: closing errors at dt, dt/2, dt/4 (J); scale: the energy put in (J)."""
+    # the three runs differ (an order is measurable: equal errors would mean the step size changed nothing)
+    assert all(math.isfinite(v) for v in e) and e[0] != e[1] and e[1] != e[2], e
     assert 1.6 < observed_order(e) < 2.4, e
     for coarse, fine in ((e[0], e[1]), (e[1], e[2])):
         assert abs(coarse) <= 2.0 * (4.0 / 3.0) * abs(coarse - fine), e

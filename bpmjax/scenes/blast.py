@@ -762,12 +762,10 @@ def top_surface_particles(positions, radii, top, center, hole_radius, patch=None
     uu, vv = (a.ravel() for a in np.meshgrid(gu, gv, indexing="ij"))
     keep = np.hypot(uu - center[0], vv - center[1]) >= hole_radius
     origins = np.stack([uu[keep], vv[keep], np.full(int(keep.sum()), top + 2.0 * rmax)], axis=1)
-    directions = np.zeros_like(origins)
-    directions[:, 2] = -1.0
     near = np.nonzero(x[:, 2] + r > top - 4.0 * rmax)[0]
     out = np.zeros(len(x), bool)
     if len(near) and len(origins):
-        hit = first_hits(origins, directions, x[near], r[near])
+        hit = first_hits_along_axis(origins, 2, -1, x[near], r[near])
         # a ray that meets no sphere (it passes between them) marks none: first_hits gives it the nearest
         met = np.sum((x[near][hit, :2] - origins[:, :2]) ** 2, axis=1) < r[near][hit] ** 2
         out[near[hit[met]]] = True
