@@ -2,6 +2,9 @@
 # Time: measured 30-34 s for the whole file (pytest's own figure 30.3 s, 32.6 s with the start-up) on the
 # shared 2-core machine: one 104-sphere float64 disc run through the command's handler at the default speed
 # (module fixture, about 23 s of it), a 4 m/s run of the same disc for exit code 4 (the same compiled step).
+# test_slow_float32_disc_names_the_rounding_of_its_positions adds 31 s (its float32 step's compile; measured with
+# the whole file, 16 tests in 70.6 s).
+import dataclasses
 import json
 import math
 import os
@@ -146,6 +149,45 @@ def test_too_fast_exits_4_with_outputs(tiny, capsys):
     # a finished test is not overwritten without --overwrite
     assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == 2
     assert "--overwrite" in capsys.readouterr().err
+
+
+def _slow_disc(precision, spacings_per_step):
+    """The tiny disc in ``precision`` with its top platen moving ``spacings_per_step`` x the float32 spacing of
+    the disc's largest coordinate per step (the calibration's Brazilian check moves it 0.65 spacings a step)."""
+    from bpmjax.core import engine
+
+    cfg = bz.load_config(text=TINY, overrides={"simulation": {"precision": precision}, "loading": {"max_steps": 200}})
+    setup = bz.build_brazilian(cfg)
+    x = np.asarray(setup.state.position, np.float64)
+    spacing = float(np.spacing(np.float32(np.max(np.abs(x)))))
+    speed = spacings_per_step * spacing / float(setup.params.dt)
+    walls = setup.params.walls
+    params = setup.params._replace(walls=walls._replace(velocity=walls.velocity * (speed / setup.speed)))
+    return dataclasses.replace(setup, params=params, speed=speed,
+                               state=engine.init(setup.model, params, setup.state.position)), spacing
+
+
+def test_slow_float32_disc_names_the_rounding_of_its_positions():
+    """A float32 disc whose platen moves less than the float32 spacing of its coordinates per step heats up
+    from the rounding of its positions and stops with "energy growth" within its first steps (the calibration's
+    Brazilian check at its fitted point: step 4); the error says so, and names float64, instead of only blaming
+    the time step (a smaller one makes it worse).  The same disc and platen in float64 runs clean."""
+    from bpmjax.core.errors import SimulationError
+
+    setup, spacing = _slow_disc("float32", 0.5)
+    assert bz.position_resolution(setup) == pytest.approx((spacing, 0.5 * spacing), rel=1e-6)
+    with pytest.raises(SimulationError) as info:
+        bz.run_brazilian(setup, quasi_static="ignore", write_h5=False)
+    err = info.value
+    assert err.quantity == "energy growth" and err.step is not None and err.step < 50
+    assert "float32 spacing" in str(err) and "float64" in str(err) and err.result is not None
+    # the note is only for a float32 disc moved less than ROUNDOFF_TRAVEL spacings per step
+    fast = dataclasses.replace(setup, speed=bz.ROUNDOFF_TRAVEL * spacing / float(setup.params.dt))
+    assert bz.roundoff_note(fast) is None
+    exact, _ = _slow_disc("float64", 0.5)
+    assert bz.roundoff_note(exact) is None
+    res = bz.run_brazilian(exact, quasi_static="ignore", write_h5=False)
+    assert res.steps == 200
 
 
 @pytest.mark.parametrize("text, words", [

@@ -63,6 +63,11 @@ from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, QuasiStaticError, UCSConfi
 
 #: the command's exit code of a test that is not quasi-static (as ``bpmjax ucs``)
 EXIT_NOT_QUASI_STATIC = 4
+#: a float32 disc whose top platen moves less than this many float32 spacings of the disc's coordinates per step
+#: is heated by the rounding of its positions (see :func:`roundoff_note`): measured on 96- and 104-sphere float32
+#: discs at rest and loaded, 0.65 and 1.0 spacings per step stopped at steps 4-5 with "energy growth", 3.1 and 6.5
+#: ran their 400-500 steps clean (float64: clean at 0.65)
+ROUNDOFF_TRAVEL = 4.0
 #: the band of the disc face the split runs through: |x| < CENTRAL_BAND x D (see :func:`crack_band_ratio`);
 #: the centre's stress is measured over |z| < CENTRAL_BAND x D of the loaded diameter (:func:`centre_tension`)
 CENTRAL_BAND = 0.25
@@ -195,6 +200,40 @@ class BrazilianSetup:
     def splitting_stress(self, force):
         """2 P / (pi D t), Pa, of platen forces ``force`` (N): the elastic solution's tension at the centre."""
         return 2.0 * np.asarray(force, np.float64) / (np.pi * self.diameter * self.thickness)
+
+
+def position_resolution(setup: BrazilianSetup) -> tuple[float, float]:
+    """(spacing, travel) in m: the spacing of the model's floating-point numbers at the disc's largest
+    coordinate (``np.spacing``; the disc is centred on the origin, so no particle's position is resolved more
+    coarsely) and the top platen's travel per step, ``speed`` x dt."""
+    x = np.asarray(setup.state.position)
+    spacing = float(np.spacing(np.max(np.abs(x)).astype(x.dtype))) if x.size else 0.0
+    return spacing, setup.speed * float(setup.params.dt)
+
+
+def roundoff_note(setup: BrazilianSetup) -> str | None:
+    """Why an "energy growth" stop of a slowly loaded float32 disc is the rounding of its positions, with
+    what to change; None when the platen moves ``ROUNDOFF_TRAVEL`` spacings or more per step (or in float64).
+
+    A float32 coordinate of a disc of radius R is resolved to about R x 6e-8 (4.7e-10 m at 6 mm); a
+    quasi-static platen can move less than that in a step.  Each step's position update is then rounded by a
+    good part of the motion itself, so the beams' loads, the stiffest in the model, do work the kinetic energy
+    does not match: the disc heats up to speeds of about one spacing per step (measured on the calibration's
+    96-sphere disc at 0.65 spacings per step: 3.6e-8 J of kinetic energy after 500 steps, 2.6e-8 J with the
+    platens at rest, against 5.7e-9 J after 200 steps in float64, the disc pushed along), while the platen puts in
+    about 2e-12 J per step at the start, so the energy check stops the run in its first steps.  The noise is far
+    below the test's loads (the largest load of a 200,000-step run of that disc: 3.060 kN in float32 with the
+    check off, 3.052 kN in float64); a smaller time step or a slower platen makes it worse, not better."""
+    if np.dtype(setup.model.spec.dtype) != np.float32:
+        return None
+    spacing, travel = position_resolution(setup)
+    if not travel < ROUNDOFF_TRAVEL * spacing:
+        return None
+    return (f"the top platen moves {travel:.3g} m per step, {travel / spacing:.2g} x the float32 spacing "
+            f"{spacing:.3g} m of the disc's coordinates (below {ROUNDOFF_TRAVEL:g} x): the rounding of the positions "
+            f"heats the disc faster than the platen works on it, whatever the time step (a smaller dt_safety or a "
+            f"slower platen makes it worse); run it in float64 ([simulation] precision = \"float64\") or move the "
+            f"platen at least {ROUNDOFF_TRAVEL:g} spacings per step")
 
 
 def brazilian_plan(cfg: BrazilianConfig, specimen):
@@ -463,8 +502,16 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
                          critical_time_step=setup.critical_time_step["critical"],
                          frame_every=cfg["simulation"]["output_every"])
     except runner.SimulationError as err:
+        note = roundoff_note(setup) if err.quantity == "energy growth" else None
+        if note is not None:
+            why = runner.SimulationError(f"{err}; but here {note}", step=err.step, code=err.code,
+                                         quantity=err.quantity, value=err.value)
+            why.result = err.result
+            err = why
         if writer is not None:
             writer.close(err.result.measures, status=f"failed: {err}")
+        if note is not None:
+            raise err from None
         raise
     except BaseException:
         if writer is not None:
