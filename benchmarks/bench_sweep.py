@@ -8,7 +8,13 @@ and XLA's temporary memory of the compiled chunk (``memory_analysis``) per membe
 the estimate ``member_bytes`` that ``batch_size = "auto"`` uses.  Baseline: the same
 members one at a time through the unbatched, jitted run (``UCSProblem.curve``), the loop a
 user would write.  The speed-up of batching is members/s batched over members/s looped.
-Every batched member is checked against its single run (max |stress difference| / peak).
+A second baseline: the same single runs two at a time from one thread per core (what
+``calibrate.ensemble`` does for the fit's seeds).  Every batched member is checked against its
+single run (max |stress difference| / peak).
+
+Devices: as ``bpmjax-calibrate sweep``, the CPU host is split into one JAX device per core
+(``calibrate.sweep.use_cpu_cores``; ``--cpu-devices 1`` for one device), and a chunk's members are
+shared among them (a ``shard_map``); the single runs use the first device.
 
     python benchmarks/bench_sweep.py                 # batch sizes 1..32
     python benchmarks/bench_sweep.py --tiny --out /tmp/b
@@ -34,12 +40,16 @@ def main(argv=None):
     ap.add_argument("--strain-end", type=float, default=0.004, help="axial strain each member runs to")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--precision", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--cpu-devices", type=int, default=None, help="CPU devices (default one per core, as the sweep command)")
     ap.add_argument("--out", default=None, help="results folder (default benchmarks/results)")
     args = ap.parse_args(argv)
 
     import jax
 
     jax.config.update("jax_enable_x64", True)  # float32 models are built float32 and stay float32 under x64
+    from calibrate.sweep import use_cpu_cores
+
+    use_cpu_cores(args.cpu_devices)
     import jax.numpy as jnp
 
     from bpmjax.scenes.ucs import build_ucs, load_config, load_specimen
@@ -76,10 +86,22 @@ def main(argv=None):
         times.append(time.perf_counter() - t0)
         single_stress.append(np.asarray(out["axial_stress_MPa"], float))
     loop_rate = 1.0 / statistics.median(times)
+    # the same single runs, one thread per core (jitted calls release the GIL)
+    import concurrent.futures
+
+    workers = max(1, len(os.sched_getaffinity(0)))
+    with concurrent.futures.ThreadPoolExecutor(workers) as pool:
+        t0 = time.perf_counter()
+        list(pool.map(lambda i: jax.block_until_ready(single({k: jnp.asarray(table[k][i]) for k in names})),
+                      range(loop_members)))
+        threads_s = time.perf_counter() - t0
+    threads_rate = loop_members / threads_s
     steps = sw1.n_steps
-    print(f"{n} spheres, {steps} steps per member ({args.precision}), {jax.devices()[0]}")
+    print(f"{n} spheres, {setup.n_beams} beams, {steps} steps per member ({args.precision}), "
+          f"{len(jax.devices())} x {jax.devices()[0]}")
     print(f"loop of single runs: {statistics.median(times):.2f} s per member (min {min(times):.2f}, max {max(times):.2f}), "
-          f"compile {loop_compile:.1f} s")
+          f"compile {loop_compile:.1f} s; {workers} threads of single runs: {threads_rate:.3f} members/s "
+          f"({threads_rate / loop_rate:.2f}x the loop)")
     rows = []
     for b in batches:
         sw = Sweeper(setup, names, strain_end, n_points)
@@ -106,6 +128,7 @@ def main(argv=None):
         row = {
             "batch": b, "compile_s": compile_s, "chunk_s_median": med, "chunk_s_min": min(ts), "chunk_s_max": max(ts),
             "members_per_s": b / med, "speedup_vs_loop": (b / med) / loop_rate,
+            "speedup_vs_threads": (b / med) / threads_rate,
             "us_per_particle_step": med / (b * n * steps) * 1e6,
             "ns_per_beam_step": med / (b * setup.n_beams * steps) * 1e9,
             "xla_temp_bytes_per_member": None if temp is None else temp / b,
@@ -122,19 +145,24 @@ def main(argv=None):
     payload = {
         "machine": machine_info(),
         "settings": {"n_particles": n, "n_beams": setup.n_beams, "steps_per_member": steps, "precision": args.precision,
-                     "strain_end": strain_end, "repeats": repeats, "config": DEFAULT_CONFIG},
+                     "strain_end": strain_end, "repeats": repeats, "config": DEFAULT_CONFIG,
+                     "devices": [str(d) for d in jax.devices()]},
         "loop": {"seconds_per_member_median": statistics.median(times), "min": min(times), "max": max(times),
                  "members_per_s": loop_rate, "compile_s": loop_compile, "members": loop_members},
+        "threads": {"workers": workers, "members": loop_members, "seconds": threads_s, "members_per_s": threads_rate,
+                    "speedup_vs_loop": threads_rate / loop_rate},
         "batched": rows,
-        "headline": {"best_batch": best["batch"], "speedup_vs_loop": best["speedup_vs_loop"]},
+        "headline": {"best_batch": best["batch"], "speedup_vs_loop": best["speedup_vs_loop"],
+                     "speedup_vs_threads": best["speedup_vs_threads"]},
         "units": "seconds, members per second, microseconds per particle-step, bytes",
     }
     path = write_json("sweep", payload, args.out)
-    _plot(rows, loop_rate, os.path.join(os.path.dirname(path), "sweep.png"), n, steps)
-    print(f"best: batch {best['batch']}, {best['speedup_vs_loop']:.2f}x the loop of single runs; wrote {path}")
+    _plot(rows, loop_rate, threads_rate, workers, os.path.join(os.path.dirname(path), "sweep.png"), n, steps)
+    print(f"best: batch {best['batch']}, {best['speedup_vs_loop']:.2f}x the loop of single runs, "
+          f"{best['speedup_vs_threads']:.2f}x {workers} threads of single runs; wrote {path}")
 
 
-def _plot(rows, loop_rate, path, n, steps):
+def _plot(rows, loop_rate, threads_rate, workers, path, n, steps):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -147,6 +175,7 @@ def _plot(rows, loop_rate, path, n, steps):
     hi = [r["batch"] / r["chunk_s_min"] for r in rows]
     ax.fill_between(b, lo, hi, alpha=0.2)
     ax.axhline(loop_rate, color="k", ls="--", label="loop of single runs")
+    ax.axhline(threads_rate, color="grey", ls=":", label=f"single runs, {workers} threads")
     ax.set_xscale("log", base=2)
     ax.set_xlabel("batch size (members per chunk)")
     ax.set_ylabel("members per second")

@@ -103,10 +103,14 @@ def _cmd_sweep(args) -> int:
     from bpmjax.io.config import SceneError
     from bpmjax.scenes.ucs import load_config
 
-    from .sweep import read_sweep_file, run_sweep_file
+    from .sweep import read_sweep_file, run_sweep_file, use_cpu_cores
 
     import os
 
+    if args.cpu_devices is not None and args.cpu_devices < 1:
+        raise SceneError(f"--cpu-devices: expected a positive count, got {args.cpu_devices}")
+    # before anything starts JAX: on CPU each core its own device, so the members' shares run side by side
+    use_cpu_cores(args.cpu_devices)
     if args.resume and not os.path.exists(os.path.join(args.out, "sweep.h5")):
         raise SceneError(f"--resume: nothing to resume in {args.out}: it has no sweep.h5; run without --resume")
     if args.resume and args.overwrite:
@@ -118,6 +122,11 @@ def _cmd_sweep(args) -> int:
         # refused here with both files' names (the Sweeper's own check cannot name them)
         raise SceneError(f"{args.config}: [parameters.weibull_modulus]: the UCS config {cfg.path or 'default'} has "
                          f"no disorder; set [beams] weibull_modulus there, or do not sweep weibull_modulus")
+    import jax
+
+    devices = jax.devices()
+    if not args.quiet:
+        print(f"devices: {len(devices)} x {devices[0].device_kind} ({devices[0].platform}); members are split among them")
     res = run_sweep_file(args.config, args.out, overwrite=args.overwrite, progress=not args.quiet)
     ok = res.status == 0
     print(f"{'metric':<22} {'min':>10} {'median':>10} {'max':>10}   (sound members)")
@@ -240,6 +249,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--resume", action="store_true",
                    help="continue the interrupted sweep in DIR (what rerunning the command does; with --resume a DIR "
                    "without sweep.h5 is refused instead of starting a new sweep)")
+    w.add_argument("--cpu-devices", type=int, default=None, metavar="N",
+                   help="on CPU, split the host into N JAX devices, each running its share of a chunk's members on its "
+                   "own core (default: one per core this process may use; 1: one device, XLA's threads). Ignored when "
+                   "JAX_NUM_CPU_DEVICES or XLA_FLAGS' --xla_force_host_platform_device_count is set, and on GPU")
     w.add_argument("--quiet", action="store_true", help="no progress bar")
     w.set_defaults(func=_cmd_sweep)
     r = sub.add_parser("rocks", help="list the shipped rocks and their figures")

@@ -30,8 +30,15 @@ rebuild every step.  A contact-list overflow in a sound member grows the capacit
 reruns the chunk, as the single-run host loop does.
 
 More than one device: members are laid out over a ``jax.sharding.Mesh`` of all visible
-devices along the batch axis (``NamedSharding(mesh, P("members"))``); ``jit`` partitions
-the batched program, so each device runs its share.  On several hosts, call
+devices (``NamedSharding(mesh, P("devices"))``) and the batched program is a ``jax.shard_map``
+over it: each device runs the ``vmap`` of its own members, and the shared decisions (rebuild,
+contacts, walls) are shared among a device's members only, so the devices never wait for each
+other inside a step.  Letting ``jit`` partition one global ``vmap`` instead turned every shared
+decision into a cross-device all-reduce per step: on 2 CPU host devices (2 cores, 412 spheres,
+16 members, float32) 0.384 s per member against 0.190 s with ``shard_map`` and 0.32 s for the
+loop of single runs (load ~1).  On CPU the host's cores become devices only when asked for
+before JAX starts (``jax_num_cpu_devices``, :func:`use_cpu_cores`; ``bpmjax-calibrate sweep``
+does it: one device per core).  On several hosts, call
 ``jax.distributed.initialize()`` in every process first (same script, same sweep file):
 ``jax.devices()`` is then the global device list, every process builds the same design,
 the inputs are made with ``jax.make_array_from_callback`` (each process supplies its own
@@ -69,6 +76,7 @@ from calibrate.fit import soft_metrics
 from .simulator import UCSProblem
 
 AXIS = "members"
+DEVICE_AXIS = "devices"
 #: sweepable parameters and their units
 PARAMETERS = {
     "youngs_modulus": "Pa",
@@ -157,6 +165,32 @@ def design(ranges: Sequence[Range], kind: str = "lhs", members: int | None = Non
     else:
         raise ValueError(f"design must be 'grid', 'lhs' or 'sobol', got {kind!r}")
     return {r.name: r.from_unit(unit[:, i]) for i, r in enumerate(ranges)}
+
+
+# ------------------------------------------------------------------ devices
+def use_cpu_cores(n: int | None = None) -> int:
+    """Make the CPU backend ``n`` devices (default: the cores this process may use), so a sweep on CPU runs
+    one share of its members per core (a ``shard_map``: see the module docstring).
+
+    The command calls it, never the library at import: it is a process-wide JAX setting, valid only before
+    JAX starts its backends.  Left alone (returns 0) when the user chose already (``JAX_NUM_CPU_DEVICES``,
+    or ``--xla_force_host_platform_device_count`` in ``XLA_FLAGS``), when ``n`` is 1 or below, or when
+    the backends have started (the setting cannot change then).  Returns the count it set.
+    """
+    if os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return 0
+    if n is None:
+        try:
+            n = len(os.sched_getaffinity(0))
+        except AttributeError:  # not on Linux
+            n = os.cpu_count() or 1
+    if n <= 1:
+        return 0
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:  # the backends are up: too late, keep what there is
+        return 0
+    return int(n)
 
 
 # ------------------------------------------------------------------ batch size
@@ -256,7 +290,7 @@ class Sweeper:
         self.mesh = None
         if len(self.devices) > 1 or jax.process_count() > 1:
 
-            self.mesh = Mesh(np.asarray(self.devices), (AXIS,))
+            self.mesh = Mesh(np.asarray(self.devices), (DEVICE_AXIS,))
 
     @staticmethod
     def _with_batch_axis(setup, spec):
@@ -298,6 +332,10 @@ class Sweeper:
 
     def _build(self):
         fn = jax.vmap(self._member, axis_name=AXIS)
+        if self.mesh is not None:
+            # each device its own members' vmap, decisions shared within the device (module docstring)
+            fn = jax.shard_map(fn, mesh=self.mesh, in_specs=PartitionSpec(DEVICE_AXIS),
+                               out_specs=PartitionSpec(DEVICE_AXIS), check_vma=False)
         return jax.jit(fn)
 
     def _inputs(self, values: dict, b: int):
@@ -306,7 +344,7 @@ class Sweeper:
         if self.mesh is None:
             return {k: jnp.asarray(v) for k, v in host.items()}
 
-        sharding = NamedSharding(self.mesh, PartitionSpec(AXIS))
+        sharding = NamedSharding(self.mesh, PartitionSpec(DEVICE_AXIS))
         return {k: jax.make_array_from_callback((b,), sharding, lambda idx, v=v: v[idx]) for k, v in host.items()}
 
     @staticmethod

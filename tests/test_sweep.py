@@ -268,6 +268,27 @@ def test_two_processes_equal_single_process(setup, batched, tmp_path):
         np.testing.assert_allclose(got, batched.curves["axial_stress_MPa"], rtol=0, atol=1e-9 * scale, equal_nan=True)
 
 
+def test_use_cpu_cores_splits_the_host_and_respects_the_users_choice():
+    """The sweep command's host split: N devices before JAX starts; nothing when the user set the count (or too late)."""
+    code = textwrap.dedent("""
+        import sys, jax
+        from calibrate.sweep import use_cpu_cores
+        set_to = use_cpu_cores(int(sys.argv[1]))
+        n = len(jax.devices())
+        print(set_to, n, use_cpu_cores(3))  # the backends are up now: left alone
+    """)
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    for key in ("JAX_NUM_CPU_DEVICES", "XLA_FLAGS"):
+        env.pop(key, None)
+    out = subprocess.run([sys.executable, "-c", code, "2"], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["2", "2", "0"]
+    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=3"
+    out = subprocess.run([sys.executable, "-c", code, "2"], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["0", "3", "0"]
+
+
 def test_metrics_stop_where_a_single_ucs_run_stops():
     """A fixed-length member that fails, drops and re-hardens: the metrics use the curve up to the UCS
     scene's stop criterion (first point with broken beams below stop_fraction x the peak so far)."""

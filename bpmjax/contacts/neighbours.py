@@ -58,6 +58,7 @@ from scipy.spatial import cKDTree
 
 from bpmjax.contacts.hertz import find_pairs
 from bpmjax.core.errors import InputError
+from bpmjax.core.safemath import dot
 
 PAIR_OVERFLOW = 1
 CELL_OVERFLOW = 2
@@ -334,7 +335,7 @@ def build(spec: NeighbourSpec, positions, radii) -> NeighbourList:
         jc = jnp.minimum(j, n - 1)
         d = positions[jc] - positions[i]
         reach = radii[i] + radii[jc] + skin
-        valid = valid & (jnp.sum(d * d, axis=-1) < reach * reach)
+        valid = valid & (dot(d, d) < reach * reach)
 
         # compact into (C, 2), rows beyond capacity dropped (and flagged)
         n_pairs = jnp.sum(valid, dtype=jnp.int32)
@@ -362,7 +363,7 @@ def needs_rebuild(spec: NeighbourSpec, nl: NeighbourList, positions) -> jax.Arra
     """() bool: some particle moved more than skin/2 since the last build."""
     d = positions - nl.reference_positions
     half_skin = jnp.asarray(0.5 * spec.skin, positions.dtype)
-    return shared_decision(spec, jnp.max(jnp.sum(d * d, axis=-1)) > half_skin * half_skin)
+    return shared_decision(spec, jnp.max(dot(d, d)) > half_skin * half_skin)
 
 
 def shared_decision(spec: NeighbourSpec, flag) -> jax.Array:

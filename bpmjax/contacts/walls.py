@@ -21,6 +21,7 @@ import jax.numpy as jnp
 
 from bpmjax.contacts.hertz import ContactParams, effective_moduli, hertz_mindlin_law
 from bpmjax.contacts.neighbours import compact_indices
+from bpmjax.core.safemath import dot
 
 
 class WallParams(NamedTuple):
@@ -67,8 +68,8 @@ def wall_forces(wall_point_now, wall_params: WallParams, x, v, w, radii, mass, h
     with jax.named_scope("wall_contacts"):
         dtype = x.dtype
         wall_normal = wall_params.normal.astype(dtype)
-        plane_offset = jnp.sum(wall_point_now.astype(dtype) * wall_normal, axis=-1)
-        signed_distance = x @ wall_normal.T - plane_offset[None, :]  # (N, W)
+        plane_offset = dot(wall_point_now.astype(dtype), wall_normal)
+        signed_distance = dot(x[:, None, :], wall_normal[None, :, :]) - plane_offset[None, :]  # (N, W)
         overlap = radii[:, None] - signed_distance
         lever = radii[:, None] - 0.5 * overlap
         normal = jnp.broadcast_to(-wall_normal[None, :, :], history.shape)  # sphere -> wall
@@ -127,8 +128,8 @@ def wall_forces_compact(wall_point_now, wall_params: WallParams, x, v, w, radii,
         n, n_walls = x.shape[0], history.shape[1]
         dtype = x.dtype
         wall_normal = wall_params.normal.astype(dtype)
-        plane_offset = jnp.sum(wall_point_now.astype(dtype) * wall_normal, axis=-1)
-        signed_distance = x @ wall_normal.T - plane_offset[None, :]  # (N, W)
+        plane_offset = dot(wall_point_now.astype(dtype), wall_normal)
+        signed_distance = dot(x[:, None, :], wall_normal[None, :, :]) - plane_offset[None, :]  # (N, W)
         overlap = radii[:, None] - signed_distance
         touch = overlap > 0
         decide = jnp.any(touch)

@@ -23,7 +23,7 @@ from bpmjax.contacts import hertz
 from bpmjax.contacts import stage as contact_stage
 from bpmjax.core import quaternion as quat
 from bpmjax.core.errors import Error
-from bpmjax.core.safemath import safe_norm
+from bpmjax.core.safemath import dot, safe_norm
 from bpmjax.core.model import Measure, State
 
 
@@ -251,8 +251,8 @@ def _group_centroids(spec, topo, position):
 
 def kinetic_energy(params, topo, state):
     mass, inertia = particle_mass(params, topo)
-    return 0.5 * jnp.sum(mass * jnp.sum(state.velocity**2, -1)) + 0.5 * jnp.sum(
-        inertia * jnp.sum(state.angular_velocity**2, -1)
+    return 0.5 * jnp.sum(mass * dot(state.velocity, state.velocity)) + 0.5 * jnp.sum(
+        inertia * dot(state.angular_velocity, state.angular_velocity)
     )
 
 
@@ -318,10 +318,10 @@ def step(model, params, state):
         if frozen is not None:
             now = state.blast.frozen | blastload.outside(params.blast, x)
             new_frozen = now & ~state.blast.frozen
-            e_frozen = 0.5 * jnp.sum(jnp.where(new_frozen, mass * jnp.sum(v_new**2, -1), 0.0))
+            e_frozen = 0.5 * jnp.sum(jnp.where(new_frozen, mass * dot(v_new, v_new), 0.0))
             if spec.rotation:
-                e_frozen = e_frozen + 0.5 * jnp.sum(jnp.where(new_frozen, inertia * jnp.sum(w_new**2, -1), 0.0))
-            speed = jnp.sqrt(jnp.sum(v_new**2, -1))
+                e_frozen = e_frozen + 0.5 * jnp.sum(jnp.where(new_frozen, inertia * dot(w_new, w_new), 0.0))
+            speed = jnp.sqrt(dot(v_new, v_new))
             blast_state = blast_state._replace(
                 frozen=now, launch_speed=jnp.where(new_frozen, speed, blast_state.launch_speed),
                 frozen_kinetic=blast_state.frozen_kinetic + e_frozen)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from bpmjax.core.safemath import safe_norm
+from bpmjax.core.safemath import dot, safe_norm
 
 
 def multiply(p, q):
@@ -47,13 +47,13 @@ def _sinc_half_terms(angle2):
 
 def from_rotation_vector(theta):
     """exp(theta/2): the unit quaternion rotating by |theta| about theta/|theta|."""
-    s, c = _sinc_half_terms(jnp.sum(theta * theta, axis=-1))
+    s, c = _sinc_half_terms(dot(theta, theta))
     return jnp.concatenate([c[..., None], s[..., None] * theta], axis=-1)
 
 
 def rotate_by_vector(theta, v):
     """Rodrigues: rotate v by the rotation vector theta (safe at theta = 0)."""
-    a2 = jnp.sum(theta * theta, axis=-1, keepdims=True)
+    a2 = dot(theta, theta, keepdims=True)
     small = a2 < 1e-8
     a2s = jnp.where(small, 1.0, a2)
     a = jnp.sqrt(a2s)
@@ -71,7 +71,7 @@ def rotation_vector_between(a, b):
     """
     c = jnp.cross(a, b)
     s = safe_norm(c, keepdims=True)
-    d = jnp.sum(a * b, axis=-1, keepdims=True)
+    d = dot(a, b, keepdims=True)
     angle = jnp.arctan2(s, d)
     ok = s > 1e-7 * (1.0 + jnp.abs(d))
     factor = jnp.where(ok, angle / jnp.where(ok, s, 1.0), 1.0 / jnp.where(ok, 1.0, d))
@@ -79,4 +79,4 @@ def rotation_vector_between(a, b):
 
 
 def normalize(q):
-    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    return q / jnp.sqrt(dot(q, q, keepdims=True))

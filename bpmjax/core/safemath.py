@@ -7,6 +7,27 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+#: the longest last axis :func:`dot` writes out as adds
+_UNROLL = 8
+
+
+def dot(a, b, keepdims=False):
+    """Sum over the last axis of a * b (broadcast), written out as adds for a short axis.
+
+    The value of ``jnp.sum(a * b, axis=-1)`` to round-off (XLA may fuse a multiply and an add), but for a last
+    axis of at most 8 (3-vectors, quaternions) it is elementwise work XLA fuses with its neighbours;
+    as a reduction, XLA:CPU hands a batched one of shape (M, N, 3) to a library reduce (YNNPACK)
+    that costs more than the arithmetic (the vmapped sweep step: ``benchmarks/bench_sweep.py``).
+    """
+    p = a * b
+    k = p.shape[-1]
+    if k > _UNROLL:
+        return jnp.sum(p, axis=-1, keepdims=keepdims)
+    s = p[..., 0]
+    for i in range(1, k):
+        s = s + p[..., i]
+    return s[..., None] if keepdims else s
+
 
 def _tiny(x):
     # a length^2 below which a vector counts as zero, relative to the dtype
