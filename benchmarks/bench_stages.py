@@ -16,10 +16,13 @@ run once (warm-up), then run ``--repeats`` times under ``jax.profiler.trace``.  
 * ``other``: what carries no stage scope (loop control, copies between stages).
 
 Containers (``while``, ``cond``, ``call``) are not counted themselves, only the thunks inside them; the
-profiled step's wall time less the sum of its thunks is ``between thunks`` (XLA's executor).  The tracer
+profiled step's wall time in which no thunk ran is ``between thunks`` (XLA's executor).  A stage's time is
+the union of its thunks' intervals over every thread (a thunk split over the pool is counted once); XLA's
+executor may run independent thunks side by side, so the stages can overlap (``stage_overlap_ms_profiled``,
+the shares then add to more than 100 %).  The tracer
 slows every thunk a little, so the shares are of the profiled step and each stage's milliseconds are
 its share of the plain (unprofiled, min of ``--repeats`` calls) step: an estimate.  Times are wall
-time of one thread (the step runs single-threaded at this size, see ``cpu_over_wall``).
+time; ``cpu_over_wall`` says how much of the step ran on the pool's threads besides.
 Each variant runs in its own process: ``native`` (the C++ beam kernel, the default where it is built)
 and ``jax`` (``BPMJAX_NATIVE=0``: the pure-JAX closed form).
 
@@ -63,6 +66,19 @@ def stage_of(op_name: str) -> str:
             if i > where:
                 best, where = stage, i
     return best
+
+
+def union_ns(spans) -> float:
+    """Length of the union of (start, end) intervals (a stage's wall time when its thunks overlap)."""
+    total, end = 0.0, None
+    for a, b in sorted(spans):
+        if end is None or a > end:
+            total += b - a
+            end = b
+        elif b > end:
+            total += b - end
+            end = b
+    return total
 
 
 def op_names(hlo_text: str) -> dict:
@@ -115,7 +131,7 @@ def child(args):
                 jax.block_until_ready(state)
             traced_wall = time.perf_counter() - t0
         pd = ProfileData.from_file(glob.glob(f"{d}/**/*.xplane.pb", recursive=True)[0])
-        per_stage, per_op, traced = collections.Counter(), collections.Counter(), 0.0
+        spans, per_op = collections.defaultdict(list), collections.Counter()
         for plane in pd.planes:
             for line in plane.lines:
                 for ev in line.events:
@@ -123,16 +139,20 @@ def child(args):
                     if name not in names or CONTAINERS.match(name):
                         continue
                     stage = stage_of(names[name])
-                    per_stage[stage] += ev.duration_ns
+                    spans[stage].append((ev.start_ns, ev.start_ns + ev.duration_ns))
+                    spans["(any)"].append((ev.start_ns, ev.start_ns + ev.duration_ns))
                     per_op[(stage, name)] += ev.duration_ns
-                    traced += ev.duration_ns
+        per_stage = {k: union_ns(v) for k, v in spans.items()}
+        busy = per_stage.pop("(any)", 0.0)
     n_steps = args.steps * args.repeats
     step_ms = min(walls) / args.steps * 1e3
     # the profiled calls run slower than the plain ones (the tracer's own cost per thunk): the shares are
     # of the profiled step, and each stage's plain figure is its share of the plain step (an estimate)
     profiled_step_ms = traced_wall / n_steps * 1e3
     rows = {s: per_stage.get(s, 0) / n_steps / 1e6 for s, _ in STAGES + (("other", ()),)}
-    rows["between thunks"] = max(profiled_step_ms - traced / n_steps / 1e6, 0.0)
+    rows["between thunks"] = max(profiled_step_ms - busy / n_steps / 1e6, 0.0)
+    # XLA's executor runs independent thunks side by side on its pool: stages may overlap in time
+    overlap_ms = sum(rows.values()) - profiled_step_ms
     shares = {s: v / profiled_step_ms for s, v in rows.items()}
     top = [{"stage": s, "thunk": n, "ms_per_step_profiled": v / n_steps / 1e6} for (s, n), v in per_op.most_common(8)]
     print(json.dumps({
@@ -140,7 +160,7 @@ def child(args):
         "n_particles": int(len(r)), "n_beams": int(len(pairs)), "steps_per_call": args.steps, "repeats": args.repeats,
         "dt_s": float(dt), "step_ms_min": step_ms, "step_ms_median": float(np.median(walls)) / args.steps * 1e3,
         "cpu_over_wall": float(sum(cpus) / sum(walls)), "profiled_step_ms": profiled_step_ms,
-        "stages_ms_per_step_profiled": rows, "stage_shares": shares,
+        "stages_ms_per_step_profiled": rows, "stage_shares": shares, "stage_overlap_ms_profiled": overlap_ms,
         "stages_ms_per_step": {k: v * step_ms for k, v in shares.items()}, "top_thunks": top,
         "error_bits": int(state.error), **step_costs(walls, args.steps, int(len(r)), int(len(pairs))),
     }), flush=True)
@@ -182,6 +202,7 @@ def main(argv=None):
               f"{row['profiled_step_ms']:.2f} ms; ms = share x the plain step)")
         for s, v in sorted(row["stage_shares"].items(), key=lambda kv: -kv[1]):
             print(f"  {s:<18} {row['stages_ms_per_step'][s]:>8.3f} {100 * v:>5.1f}%")
+        print(f"  (stages overlapping in time: {row['stage_overlap_ms_profiled']:.3f} ms of the profiled step)")
     payload = {"machine": machine_info(), "load_avg_1_5_15min_start": list(load0), "rows": rows,
                "units": "milliseconds of wall time per step (one thread); shares of the plain step's wall time",
                "note": "shares of the profiled step (the tracer's cost included); ms = share x the plain step"}

@@ -103,6 +103,9 @@ def main(argv=None):
           f"compile {loop_compile:.1f} s; {workers} threads of single runs: {threads_rate:.3f} members/s "
           f"({threads_rate / loop_rate:.2f}x the loop)")
     rows = []
+    nd = len(jax.devices())
+    # a chunk is split evenly among the devices: batch sizes are multiples of the device count
+    batches = sorted({-(-b // nd) * nd for b in batches})
     for b in batches:
         sw = Sweeper(setup, names, strain_end, n_points)
         vals = {k: table[k][:b] for k in names}

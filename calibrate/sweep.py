@@ -231,7 +231,15 @@ def member_bytes(setup, n_points: int, curve_every: int, gradients: bool) -> int
 def auto_batch_size(setup, n_points: int, curve_every: int, gradients: bool = False, n_devices: int = 1,
                     fraction: float = 0.5, cap: int = 256) -> int:
     """Members per chunk: ``fraction`` of the free memory (per device) over :func:`member_bytes`,
-    at most ``cap`` per device, a multiple of the device count."""
+    at most ``cap`` per device, a multiple of the device count.
+
+    On CPU: one member per device.  There a member's step is compute-bound on one core, and a ``vmap``
+    of several members per device costs more per member than one alone once beams break and the
+    members' contacts differ (``benchmarks/bench_sweep.py``, 412 spheres to 0.4 % strain, 2 cores, one
+    device per core, load ~1: 2.98 members/s at one member per device, 2.25 at 2, 2.18 at 8, 2.15 at 16).
+    """
+    if jax.devices()[0].platform == "cpu":
+        return n_devices
     per_device = max(1, int(fraction * _available_bytes() // max(member_bytes(setup, n_points, curve_every, gradients), 1)))
     return n_devices * max(1, min(per_device, cap))
 
