@@ -247,7 +247,22 @@ def external_check(fitter, specimen_path, base_path, work):
 def bts_check(cfg, values, seed_cfg):
     """BTS of the fit's Brazilian disc at ``values`` and at each threshold x 0.5 (one seed): can it be a target?
     When the check stops with a simulation error at the config's time step, it is tried again at half the
-    ``dt_safety`` (both reported)."""
+    ``dt_safety`` (both reported).
+
+    The check runs the disc in float64 (its slow platen is below what float32 resolves: ``calibrate.tension``), which
+    needs 64-bit JAX: on for the check, as ``bpmjax-calibrate`` has it, and put back after (the fits of this script
+    run as they did)."""
+    import jax
+
+    was = bool(jax.config.jax_enable_x64)
+    jax.config.update("jax_enable_x64", True)
+    try:
+        return _bts_check_retried(cfg, values, seed_cfg)
+    finally:
+        jax.config.update("jax_enable_x64", was)
+
+
+def _bts_check_retried(cfg, values, seed_cfg):
     from bpmjax.scenes.ucs import replace_config
 
     out = _bts_check(cfg, values, seed_cfg)
@@ -281,17 +296,22 @@ def _bts_check(cfg, values, seed_cfg):
     out = {"values": values, "seeds": seeds, "bts_mpa": base["bts_mpa"], "quasi_static": bool(base["quasi_static"]),
            "quasi_static_error": base["quasi_static_error"], "n_particles": base["n_particles"],
            "n_beams": base["n_beams"], "diameter_m": base["diameter_m"], "thickness_m": base["thickness_m"],
-           "lab_bts_mpa": rock_targets("lac_du_bonnet", bts=True).bts_mpa}
+           "lab_bts_mpa": rock_targets("lac_du_bonnet", bts=True).bts_mpa,
+           **{k: base[k] for k in ("peak_reached", "status", "peak_force_kn", "peak_displacement_mm", "steps",
+                                   "step_budget", "budget_travel_mm", "dt_s", "speed_m_s", "precision",
+                                   "precision_note", "wall_seconds")}}
     for k in ("strain_threshold", "angle_threshold"):
         r = tc.run(dict(values, **{k: values[k] * 0.5}), seeds)
         out[f"bts_mpa_{k}_x0.5"] = r["bts_mpa"]
-        out[f"d_log_bts_d_log_{k}"] = math.log(r["bts_mpa"] / base["bts_mpa"]) / math.log(0.5)
+        out[f"peak_reached_{k}_x0.5"] = r["peak_reached"]
+        out[f"steps_{k}_x0.5"] = r["steps"]
+        out[f"d_log_bts_d_log_{k}"] = math.log(r["bts_mpa"] / base["bts_mpa"]) / math.log(0.5)  # NaN: no peak
     out["seconds"] = time.perf_counter() - t0
     slope = out["d_log_bts_d_log_strain_threshold"]
-    out["usable"] = bool(abs(slope) >= MIN_TENSION_SLOPE and out["quasi_static"])
+    out["usable"] = bool(abs(slope) >= MIN_TENSION_SLOPE and out["quasi_static"] and out["peak_reached"])
     out["why"] = (f"d log BTS / d log strain_threshold = {slope:.3f} (the fit's tension stage needs |.| >= "
                   f"{MIN_TENSION_SLOPE}); d log BTS / d log angle_threshold = {out['d_log_bts_d_log_angle_threshold']:.3f}; "
-                  f"quasi-static: {out['quasi_static']}")
+                  f"quasi-static: {out['quasi_static']}; peak reached: {out['peak_reached']}")
     return out
 
 
@@ -304,7 +324,8 @@ def bts_only(args) -> int:
     up = uptime()
     out = bts_check(load_config(DEFAULT_CONFIG), values, {"specimen": {"diameter": 0.010, "height": 0.020}} if args.small else {})
     path = write_json("calibrate_bts", {**out, "uptime_start": up, "uptime_end": uptime(), "machine": machine_info()}, args.out)
-    print({k: out.get(k) for k in ("bts_mpa", "lab_bts_mpa", "usable", "why")})
+    print({k: out.get(k) for k in ("bts_mpa", "lab_bts_mpa", "peak_reached", "peak_displacement_mm", "steps",
+                                   "quasi_static_error", "precision", "wall_seconds", "seconds", "usable", "why")})
     print("wrote", path)
     return 0
 

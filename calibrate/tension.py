@@ -8,14 +8,19 @@ is the target that should determine it.
 
 :func:`brazilian_config` is the Brazilian test that belongs to a UCS calibration config: the same
 spheres, bonding, beams, contacts, damping and precision, a disc of the UCS specimen's diameter and half
-its diameter thick (ISRM's ratio).  :class:`TensionCheck` runs it at a candidate's physical values, with
+its diameter thick (ISRM's ratio).  A float32 disc whose slow (quasi-static) platen moves less per step than
+float32 resolves its coordinates is run in float64 (:meth:`TensionCheck.base`, :func:`precision_note`): that is
+the calibration's disc at the check's speed.  :class:`TensionCheck` runs it at a candidate's physical values, with
 the UCS candidate's similarity rules (``bpmjax.scenes.ucs.candidate_params``: every stiffness x lambda =
 E_b / E_b,config, dt / sqrt(lambda), platen speed and viscous damping x sqrt(lambda); the run takes the
 same steps and BTS is lambda x larger), for each disorder seed (``calibrate.ensemble.seed_model``: seed s
 has the Weibull draws of ``[beams] seed = s``), each member the scene's own run
 (``bpmjax.scenes.brazilian.run_brazilian``), in a pool of threads (one per core: on CPU separate runs in
 threads beat a ``vmap``, ``calibrate.ensemble``).  Each member stops when its own test has failed, as
-``bpmjax brazilian`` does; the metrics are the means over the seeds of each seed's metric.
+``bpmjax brazilian`` does, within a step budget derived from the candidate's strain threshold
+(:func:`step_budget`); a member that reaches it before its peak has no BTS (``peak_reached`` false, status
+"no peak"), as the scene reports a run cut off by its limits.  The metrics are the means over the seeds of each
+seed's metric.
 """
 from __future__ import annotations
 
@@ -26,9 +31,12 @@ from typing import Sequence
 
 import numpy as np
 
+import jax
+
 from bpmjax.core import engine
+from bpmjax.io.config import record_step_limit
 from bpmjax.scenes import brazilian as bz
-from bpmjax.scenes.ucs import UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static
+from bpmjax.scenes.ucs import N_PLATENS, UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static
 
 from .ensemble import add_seed_figures, default_threads, distinct_seeds, run_members, seed_model
 
@@ -52,6 +60,21 @@ REFERENCE_MODULUS = float(UCS_SCHEMA["beams"]["youngs_modulus"][1])  # 7.3e12 Pa
 VALUES = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus", "diameter_ratio")
 #: the members' metrics whose spread over the seeds is reported
 SPREAD_METRICS = ("bts_mpa", "peak_force_kn", "peak_displacement_mm")
+#: the step budget of a member (:func:`step_budget`): the platen may travel D x max(PEAK_TRAVEL_FACTOR x eps_th,
+#: ANGLE_TRAVEL_FACTOR x theta_th), an estimate of the travel at the peak (BTS / E as a strain, times D) for each
+#: way a beam breaks (Kun-Herrmann: (eps / eps_th)^2 + theta / theta_th >= 1), with a margin of about 2.
+#: Tension: a beam breaks in tension alone at its strain threshold, so the centre's tensile strain at the first
+#: break is at most the mean threshold eps_th (disorder: the first break is the weakest beam's); the travel is
+#: that strain x D times the disc's ratio of diametral shortening to the centre's strain (the load concentrates
+#: under the platens): 4.  Bending: on the calibration's disc the peak is set by the angle threshold (the beams
+#: under a platen break on theta / theta_th, in compression).  Measured at the main job's fitted point (96
+#: spheres, float64, the check's speed, seed 0; ``benchmarks/bench_calibrate.py --bts-only``): the peak at 0.1020
+#: mm of travel (step 335,660) = 0.365 theta_th D = 1.83 eps_th D; with eps_th x 0.5 at 0.1033 mm (step 339,780:
+#: the same peak, 3.7 eps_th D, so eps_th alone would not bound it); with theta_th x 0.5 at 0.0563 mm (step
+#: 185,060) = 0.403 theta_th D.  So ANGLE_TRAVEL_FACTOR 0.8, twice the larger.  Overestimating costs nothing (a
+#: member stops at its peak); a member that still reaches its budget reports no peak, never a BTS.
+PEAK_TRAVEL_FACTOR = 4.0
+ANGLE_TRAVEL_FACTOR = 0.8
 
 
 def _first(v) -> float:
@@ -64,10 +87,12 @@ def brazilian_config(ucs_cfg: UCSConfig, overrides: dict | None = None) -> bz.Br
     [specimen]: the UCS specimen's sphere sizes, packing seed, refill and gap tolerance, a disc of diameter
     D = the UCS specimen's diameter and thickness D / 2 (always packed: a UCS specimen file is a cylinder of
     another shape).  [beams], [contacts], [damping]: the UCS config's.  [simulation]: its precision,
-    curve_every and dt_safety (the time step is chosen for the disc).  [platens]: the UCS platens' modulus
+    curve_every and dt_safety (the time step is chosen for the disc; a float32 precision may be raised to float64
+    by :meth:`TensionCheck.base`).  [platens]: the UCS platens' modulus
     and Poisson ratio, friction the Brazilian scene's default (0.5: a disc on frictionless platens rolls),
     speed ``SPEED`` x sqrt(E_b / ``REFERENCE_MODULUS``) (quasi-static, see ``SPEED``).  [loading]: the UCS
-    config's stop_fraction and max_steps, the Brazilian travel limit.  ``overrides`` {section: {key: value}}
+    config's stop_fraction and max_steps, the Brazilian travel limit (a member replaces max_steps by its step
+    budget, :func:`step_budget`).  ``overrides`` {section: {key: value}}
     are applied last (a key set to None stays None)."""
     sp, pl = ucs_cfg["specimen"], ucs_cfg["platens"]
     d = float(sp["diameter"])
@@ -92,10 +117,49 @@ def brazilian_config(ucs_cfg: UCSConfig, overrides: dict | None = None) -> bz.Br
 
 
 def with_params(setup: bz.BrazilianSetup, params) -> bz.BrazilianSetup:
-    """The same Brazilian test with other parameters: the state at rest re-evaluated for them, the speed theirs."""
+    """The same Brazilian test with a candidate's parameters (``bpmjax.scenes.ucs.candidate_params`` of ``setup``):
+    the state at rest re-evaluated for them, the speed theirs, and the critical time steps theirs: similarity
+    multiplies every stiffness by lambda = E_b / E_b,setup with the masses unchanged, so every critical step (each
+    mechanism's, with its damping reduction: the viscous damping x sqrt(lambda) keeps the damping ratio) is
+    divided by sqrt(lambda), as the candidate's dt is; the runner's messages quote dt against it."""
     speed = float(-np.asarray(params.walls.velocity)[1, 2])  # the top platen (wall 1), moving down
+    lam = float(np.asarray(params.beam_youngs_modulus)[0]) / float(np.asarray(setup.params.beam_youngs_modulus)[0])
+    critical = {k: float(v) / math.sqrt(lam) for k, v in setup.critical_time_step.items()}
     return dataclasses.replace(setup, params=params, state=engine.init(setup.model, params, setup.state.position),
-                               speed=speed)
+                               speed=speed, critical_time_step=critical)
+
+
+def step_budget(setup: bz.BrazilianSetup) -> tuple[int, float]:
+    """(steps, travel m): the member's step budget, the steps for the top platen to travel
+    D x max(PEAK_TRAVEL_FACTOR x eps_th, ANGLE_TRAVEL_FACTOR x theta_th) (the candidate's strain and angle
+    thresholds, the largest of the materials'; D the disc's diameter), at most what one run records
+    (``record_step_limit``).  The travel per step does not depend on the candidate's modulus (similarity)."""
+    eps = float(np.max(np.asarray(setup.params.strain_threshold)))
+    theta = float(np.max(np.asarray(setup.params.angle_threshold)))
+    travel = max(PEAK_TRAVEL_FACTOR * eps, ANGLE_TRAVEL_FACTOR * theta) * setup.diameter
+    every = setup.curve_every
+    return min(setup.steps_to(travel), record_step_limit(0, N_PLATENS) // every * every), travel
+
+
+def precision_note(setup: bz.BrazilianSetup) -> str | None:
+    """Why a float32 check runs its disc in float64 (None: float32 resolves the platen's travel, or float64).
+
+    The check's platen is slow by design (SPEED: quasi-static), and its travel per step, speed x dt, does not
+    depend on the candidate (similarity: the speed x sqrt(lambda), dt / sqrt(lambda)); on the calibration's disc
+    (12 mm, 96 spheres) it is 3.04e-10 m, 0.65 x the float32 spacing of the coordinates, below the
+    ``bpmjax.scenes.brazilian.ROUNDOFF_TRAVEL`` spacings per step that float32 resolves (``roundoff_note``:
+    the rounding of the positions heats the disc, and the run stops with "energy growth" within a few steps)."""
+    note = bz.roundoff_note(setup)
+    return None if note is None else f"float64, since in float32 {note}"
+
+
+def require_x64(why: str):
+    """A float64 model needs 64-bit JAX; without it (``jax_enable_x64`` off) the arrays would be float32.  The
+    commands (``bpmjax``, ``bpmjax-calibrate``) turn it on; a script must (``jax.config.update("jax_enable_x64",
+    True)``).  Raises RuntimeError saying so."""
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError(f"the Brazilian check runs its disc in float64 ({why}), which needs 64-bit JAX: call "
+                           f"jax.config.update('jax_enable_x64', True) before the check (bpmjax-calibrate does)")
 
 
 class TensionCheck:
@@ -109,20 +173,52 @@ class TensionCheck:
         self.config = brazilian_config(ucs_cfg)
         self.disc = disc if disc is not None else bz.load_specimen(self.config)
         self.threads = max(1, int(threads or default_threads()))
-        self._bases = {}  # diameter ratio -> base BrazilianSetup
+        self._bases = {}  # (diameter ratio, precision) -> base BrazilianSetup
+        if self.config["simulation"]["precision"] == "float64":
+            require_x64("the UCS config's precision")
+        self.precision_note = None  # why the disc runs in float64 when the config is float32 (precision_note)
 
-    def base(self, diameter_ratio: float | None = None) -> bz.BrazilianSetup:
-        """The test at the config's parameters, at ``diameter_ratio`` (default the config's) built into the plan
-        (it changes the stiffness, so the time step is chosen for it, as ``bpmjax.scenes.ucs.build_ucs`` does);
-        built once per diameter ratio."""
-        own = _first(self.config["beams"]["diameter_ratio"])
-        key = own if diameter_ratio is None else float(diameter_ratio)
+    def _build(self, ratio: float, precision: str) -> bz.BrazilianSetup:
+        key = (ratio, precision)
         if key not in self._bases:
             cfg = self.config
-            if key != own:
-                cfg = dataclasses.replace(cfg, sections={**cfg.sections, "beams": {**cfg["beams"], "diameter_ratio": key}})
-            self._bases[key] = bz.build_brazilian(cfg, specimen=self.disc)
+            sections = {**cfg.sections, "simulation": {**cfg["simulation"], "precision": precision}}
+            if ratio != _first(cfg["beams"]["diameter_ratio"]):
+                sections["beams"] = {**cfg["beams"], "diameter_ratio": ratio}
+            self._bases[key] = bz.build_brazilian(dataclasses.replace(cfg, sections=sections), specimen=self.disc)
         return self._bases[key]
+
+    def base(self, diameter_ratio: float | None = None, speed_factor: float = 1.0) -> bz.BrazilianSetup:
+        """The test at the config's parameters, at ``diameter_ratio`` (default the config's) built into the plan
+        (it changes the stiffness, so the time step is chosen for it, as ``bpmjax.scenes.ucs.build_ucs`` does);
+        built once per diameter ratio and precision.
+
+        Precision: the config's, but a float32 disc whose platen, at ``speed_factor`` x the config's speed, moves
+        less than ``bpmjax.scenes.brazilian.ROUNDOFF_TRAVEL`` float32 spacings of its coordinates per step
+        (:func:`precision_note`) is run in float64 instead (``self.precision_note`` says why; 64-bit JAX
+        required, :func:`require_x64`).  The rule, not "always float64": a float32 disc that resolves its
+        platen keeps the cheaper float32.  At the check's own speed (SPEED) the calibration's disc moves 0.65
+        spacings per step, and that ratio does not change with a candidate's modulus or thresholds (similarity)
+        nor much with the sphere sizes (dt ~ r_min, the spacing ~ D), so the check of a float32 calibration
+        runs in float64.  Its cost, measured on that disc (96 spheres; 2-core machine, shared, load 1.5-3.5): the
+        step alone (``runner.run``, no callbacks, the fitted point) 3.95 and 3.94 s per 100,000 steps in float32
+        against 5.85 and 5.80 s in float64 (x 1.48); a member (the scene's run, a curve point every
+        ``curve_every`` = 20 steps: its host work is the same in both), at the fitted thresholds and the config's
+        diameter ratio, to its peak at 84,240 steps: 7.80 and 7.13 s in float32 against 9.59 and 11.14 s in
+        float64 (x 1.23 and x 1.56, alternating runs); an earlier measurement, 200,000 steps, 64.2 s against
+        70.8 s (x 1.10).  Float32 runs there with the energy check off only: with it, it stops at step 4-5.  At
+        the fitted point a float64 member ran to its peak, 335,660 steps, in 46.0 s (load 1.3-1.7)."""
+        own = _first(self.config["beams"]["diameter_ratio"])
+        ratio = own if diameter_ratio is None else float(diameter_ratio)
+        precision = self.config["simulation"]["precision"]
+        setup = self._build(ratio, precision)
+        if precision == "float32":
+            note = precision_note(dataclasses.replace(setup, speed=setup.speed * float(speed_factor)))
+            if note is not None:
+                require_x64(note)
+                self.precision_note = note
+                setup = self._build(ratio, "float64")
+        return setup
 
     def setup(self, values: dict, speed_factor: float = 1.0) -> bz.BrazilianSetup:
         """The test at the candidate's physical ``values`` {youngs_modulus, strain_threshold, angle_threshold,
@@ -132,7 +228,7 @@ class TensionCheck:
         unknown = set(values) - set(VALUES)
         if unknown:
             raise ValueError(f"unknown candidate values {sorted(unknown)}; known: {', '.join(VALUES)}")
-        base = self.base(values.get("diameter_ratio"))
+        base = self.base(values.get("diameter_ratio"), speed_factor)
         cand = {k: float(values[k]) for k in ("youngs_modulus", "strain_threshold", "angle_threshold") if k in values}
         if base.model.spec.disorder and "weibull_modulus" in values:
             cand["weibull_modulus"] = float(values["weibull_modulus"])
@@ -140,12 +236,24 @@ class TensionCheck:
             cand["platen_speed"] = base.speed * float(speed_factor)
         return with_params(base, candidate_params(base, cand))
 
-    def member(self, setup: bz.BrazilianSetup, seed: int) -> bz.BrazilianResult:
-        """One seed's test: ``setup`` with the Weibull draws of disorder seed ``seed``, the scene's own run."""
+    def member(self, setup: bz.BrazilianSetup, seed: int, max_steps: int | None = None) -> bz.BrazilianResult:
+        """One seed's test: ``setup`` with the Weibull draws of disorder seed ``seed``, the scene's own run, to its
+        stop criterion or ``max_steps`` (default the derived budget, :func:`step_budget`, with the travel limit
+        raised to it where it is shorter, so the budget is what ends a member that has not failed).  A member
+        that ends at a limit has no peak: its summary's ``peak_reached`` is false, ``bts_mpa`` NaN and ``status``
+        "no peak: ..." (as ``bpmjax brazilian`` reports it)."""
         s = dataclasses.replace(setup, model=seed_model(setup.model, seed)) if setup.model.spec.disorder else setup
+        steps, travel = step_budget(s)
+        ld = dict(s.config["loading"])
+        if max_steps is None:
+            ld["max_steps"] = steps
+            ld["strain_limit"] = max(float(ld["strain_limit"]), travel / s.diameter)
+        else:
+            ld["max_steps"] = int(max_steps)
+        s = dataclasses.replace(s, config=dataclasses.replace(s.config, sections={**s.config.sections, "loading": ld}))
         return bz.run_brazilian(s, quasi_static="ignore", write_h5=False)
 
-    def run(self, values: dict, seeds: Sequence[int], speed_factor: float = 1.0) -> dict:
+    def run(self, values: dict, seeds: Sequence[int], speed_factor: float = 1.0, max_steps: int | None = None) -> dict:
         """The check at ``values`` (see :meth:`setup`) over disorder ``seeds``: a summary dict.
 
         ``bts_mpa`` (and every SPREAD_METRICS key): the mean over the seeds of each seed's figure;
@@ -153,13 +261,20 @@ class TensionCheck:
         ddof 1; 0 for one seed}; ``quasi_static`` (every seed quasi-static by the scene's check),
         ``quasi_static_error`` (the worst seed's), ``status``; ``steps`` (the longest member's; ``seed_steps``
         each one's), ``wall_seconds`` (the whole check); the first seed's disc figures (``n_particles``,
-        ``n_beams``, ``diameter_m``, ``thickness_m``, ``dt_s``) and the platen ``speed_m_s``."""
+        ``n_beams``, ``diameter_m``, ``thickness_m``, ``dt_s``) and the platen ``speed_m_s``; ``precision``
+        (the disc's) and ``precision_note`` (why float64, or None); ``step_budget`` and ``budget_travel_mm``
+        (:func:`step_budget`; ``max_steps`` replaces the budget).
+
+        ``peak_reached``: every member ended at its stop criterion (``seed_peak_reached`` each one's).  A member
+        that ended at its step or travel limit has no BTS: then ``bts_mpa``, ``peak_force_kn`` and
+        ``peak_displacement_mm`` are NaN (a mean over the seeds with one missing is not the check's figure) and
+        ``status`` is "no peak: ..." naming the seeds and the first one's limit."""
         seeds = distinct_seeds(seeds)
         setup = self.setup(values, speed_factor)
         if not setup.model.spec.disorder and len(seeds) > 1:
             raise ValueError("several seeds need disorder: set [beams] weibull_modulus in the UCS config")
         t0 = time.perf_counter()
-        members = run_members(lambda k: self.member(setup, seeds[k]), len(seeds), self.threads)
+        members = run_members(lambda k: self.member(setup, seeds[k], max_steps), len(seeds), self.threads)
         wall = time.perf_counter() - t0
         per = [m.summary for m in members]
         first = per[0]
@@ -172,6 +287,16 @@ class TensionCheck:
         judge_quasi_static(out, "Brazilian check (the worst seed): top and bottom platen forces", setup.speed, "ignore")
         out["seed_steps"] = [int(p["steps"]) for p in per]
         out["steps"] = max(out["seed_steps"])
+        out["step_budget"], travel = step_budget(setup)
+        out["budget_travel_mm"] = travel * 1e3
+        out["precision"] = str(np.dtype(setup.model.spec.dtype))
+        out["precision_note"] = self.precision_note if out["precision"] != self.config["simulation"]["precision"] else None
+        out["seed_peak_reached"] = [bool(p["peak_reached"]) for p in per]
+        out["peak_reached"] = all(out["seed_peak_reached"])
+        if not out["peak_reached"]:
+            late = [s for s, ok in zip(seeds, out["seed_peak_reached"]) if not ok]
+            first = per[out["seed_peak_reached"].index(False)]
+            out["status"] = f"no peak (seeds {late}): seed {late[0]}'s {first['status']}"
         out["wall_seconds"] = wall
         out["units"] = ("bts_mpa MPa (2 P_max / (pi D t)), forces kN, displacements mm, lengths m, dt_s and "
                         "wall_seconds s, speed_m_s m/s; metrics: means over the seeds of each seed's metric; "

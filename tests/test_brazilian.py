@@ -67,6 +67,7 @@ def test_outputs_and_strict_summary(tiny):
                 "status", "units"):
         assert key in s, key
     assert s["status"] == "complete" and s["quasi_static"] is True
+    assert s["peak_reached"] is True and s["end"] == "stop criterion" and s["largest_force_kn"] == s["peak_force_kn"]
     assert s["diameter_m"] == pytest.approx(0.012, rel=0.05) and s["thickness_m"] == pytest.approx(0.006, rel=0.05)
     assert "MPa" in s["units"] and "kN" in s["units"]
     curve = _curve(out / "curve.csv")
@@ -188,6 +189,11 @@ def test_slow_float32_disc_names_the_rounding_of_its_positions():
     assert bz.roundoff_note(exact) is None
     res = bz.run_brazilian(exact, quasi_static="ignore", write_h5=False)
     assert res.steps == 200
+    # cut off by [loading] max_steps long before any beam breaks: no peak, so no BTS, and the status says so
+    s = res.summary
+    assert s["peak_reached"] is False and s["end"] == "step limit" and s["broken_fraction"] == 0.0
+    assert math.isnan(s["bts_mpa"]) and math.isnan(s["peak_force_kn"]) and s["largest_force_kn"] > 0.0
+    assert s["status"].startswith("no peak") and "[loading] max_steps" in s["status"]
 
 
 @pytest.mark.parametrize("text, words", [

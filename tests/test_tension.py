@@ -122,3 +122,84 @@ def test_the_disc_belongs_to_the_ucs_config(check):
     assert plain["beams"]["weibull_modulus"] is None and plain["platens"]["friction"] == 0.3
     with pytest.raises(ValueError, match="unknown candidate"):
         check.setup({"youngs_modulus": E0, "speed": 1.0})
+
+
+def test_a_float32_check_runs_its_disc_in_float64_where_float32_cannot_resolve_its_platen(check):
+    """The calibration's config is float32; at the check's quasi-static speed its disc's platen moves less per step
+    than ROUNDOFF_TRAVEL float32 spacings of the disc's coordinates (position_resolution of the float32 build), so
+    the check builds the disc in float64 and says why; at a speed ROUNDOFF_TRAVEL spacings per step and more the
+    float32 disc resolves it and stays float32.  64-bit JAX off: the float64 disc is refused, not made float32."""
+    import jax
+
+    cfg32 = load_config(DEFAULT_CONFIG)
+    assert cfg32["simulation"]["precision"] == "float32"
+    c32 = TensionCheck(cfg32, disc=check.disc, threads=1)
+    own = bz.build_brazilian(c32.config, specimen=check.disc)  # the config's own precision
+    assert np.dtype(own.model.spec.dtype) == np.float32
+    spacing, travel = bz.position_resolution(own)
+    assert travel < bz.ROUNDOFF_TRAVEL * spacing
+    base = c32.base()
+    assert np.dtype(base.model.spec.dtype) == np.float64 and c32.precision_note is not None
+    assert "float32 spacing" in c32.precision_note
+    assert float(base.params.dt) == pytest.approx(float(own.params.dt), rel=1e-5)  # the same disc and step
+    fast = 1.01 * bz.ROUNDOFF_TRAVEL * spacing / travel
+    assert np.dtype(c32.base(speed_factor=fast).model.spec.dtype) == np.float32
+    assert np.dtype(c32.setup(VALUES, speed_factor=fast).model.spec.dtype) == np.float32
+    assert np.dtype(c32.setup(VALUES).model.spec.dtype) == np.float64
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(RuntimeError, match="jax_enable_x64"):
+            c32.base()
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
+def test_a_candidates_critical_step_is_its_own(check):
+    """At lambda = E_b / E_b,config = 4 every stiffness is 4 x larger and the masses the same: the candidate's
+    critical steps (quoted against its dt in the runner's messages) are half the base's, as its dt is, and equal
+    the critical steps of the disc built from a config with that modulus and the similarity's other rules: viscous
+    damping x 2 and every speed x 2, the contacts' design impact speed max_speed included (the contact limit is
+    the Hertz time of an impact at max_speed, ~ E^-0.4 v^-0.2: x 4^-0.5 only with v x 2)."""
+    base = check.base()
+    cand = check.setup({**VALUES, "youngs_modulus": 4.0 * E0})
+    assert set(cand.critical_time_step) == set(base.critical_time_step)
+    for k, v in base.critical_time_step.items():
+        assert cand.critical_time_step[k] == pytest.approx(0.5 * v, rel=1e-12), k
+    assert float(cand.params.dt) == pytest.approx(0.5 * float(base.params.dt), rel=1e-12)
+    own = bz.build_brazilian(brazilian_config(CONFIG, overrides={
+        "beams": {"youngs_modulus": 4.0 * E0}, "damping": {"viscous": 2.0 * CONFIG["damping"]["viscous"]},
+        "contacts": {"max_speed": 2.0 * CONFIG["contacts"]["max_speed"]}}), specimen=check.disc)
+    for k, v in own.critical_time_step.items():
+        assert cand.critical_time_step[k] == pytest.approx(v, rel=1e-6), k
+
+
+def test_a_member_cut_off_before_its_peak_has_no_bts_and_the_budget_reaches_the_peak(check, result):
+    """The derived step budget (D x max(PEAK_TRAVEL_FACTOR eps_th, ANGLE_TRAVEL_FACTOR theta_th) of platen travel) takes every seed of the small
+    disc to its stop criterion, the peak inside the budget; the same member stopped at a step limit one curve
+    point before its peak reports no peak, no BTS, and says which limit to raise; so does the check."""
+    from calibrate.tension import ANGLE_TRAVEL_FACTOR, PEAK_TRAVEL_FACTOR, step_budget
+
+    setup = check.setup(VALUES, speed_factor=FAST)
+    steps, travel = step_budget(setup)
+    assert travel == pytest.approx(max(PEAK_TRAVEL_FACTOR * VALUES["strain_threshold"],
+                                       ANGLE_TRAVEL_FACTOR * VALUES["angle_threshold"]) * setup.diameter, rel=1e-12)
+    assert steps == setup.steps_to(travel)
+    assert result["step_budget"] == steps and result["budget_travel_mm"] == pytest.approx(travel * 1e3)
+    assert result["peak_reached"] and all(result["seed_peak_reached"])
+    assert max(result["seed_steps"]) <= steps
+    assert max(result["seed_metrics"]["peak_displacement_mm"]) < travel * 1e3
+    assert math.isfinite(result["bts_mpa"]) and not result["status"].startswith("no peak")  # (FAST: not quasi-static)
+    # one curve point before seed 0's peak
+    every = setup.curve_every
+    per_step = setup.speed * float(setup.params.dt) * 1e3  # mm
+    peak_step = result["seed_metrics"]["peak_displacement_mm"][0] / per_step
+    cut = int(peak_step // every) * every - every
+    assert cut > 0
+    short = check.member(setup, SEEDS[0], max_steps=cut)
+    s = short.summary
+    assert short.steps == cut and s["peak_reached"] is False and s["end"] == "step limit"
+    assert math.isnan(s["bts_mpa"]) and math.isnan(s["peak_force_kn"]) and math.isnan(s["peak_displacement_mm"])
+    assert s["status"].startswith("no peak") and "max_steps" in s["status"]
+    assert s["largest_force_kn"] < result["seed_metrics"]["peak_force_kn"][0]
+    out = check.run(VALUES, SEEDS[:1], speed_factor=FAST, max_steps=cut)
+    assert out["peak_reached"] is False and math.isnan(out["bts_mpa"]) and out["status"].startswith("no peak")

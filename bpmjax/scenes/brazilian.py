@@ -101,6 +101,9 @@ PAPER_PRESET = {
     "loading": {"max_steps": 1_000_000},
 }
 
+#: why a run ended (``summary["end"]``): its stop criterion (after the peak: a test), or a limit before it (no BTS)
+RUN_ENDS = ("stop criterion", "step limit", "travel limit")
+
 OUTPUTS = ("curve.csv", "summary.json", "curve.png", "cracks.png", "run.h5", "run.xdmf")
 
 
@@ -411,13 +414,22 @@ class BrazilianResult:
     wall_seconds: float
 
 
-def summarize(setup: BrazilianSetup, curve: dict, steps: int, wall_seconds: float, final_state=None) -> dict:
+def summarize(setup: BrazilianSetup, curve: dict, steps: int, wall_seconds: float, final_state=None,
+              end: str = "stop criterion") -> dict:
     """summary.json content from a full-resolution curve (BTS in MPa, forces in kN, lengths in m and mm).
 
     The peak load P_max is the largest of the curve (ISRM, ASTM D3967: the maximum load; the run ends at
     the stop criterion, so the curve holds the test and no debris); ``centre_stress_ratio`` is the median
     over the quasi-static check's points (:func:`loading_window`) of the measured centre stress over
-    2 P / (pi D t), Hertz's elastic value (1 in the continuum)."""
+    2 P / (pi D t), Hertz's elastic value (1 in the continuum).
+
+    ``end``: why the run ended, "stop criterion" (the load fell after its peak: ``softened``), "step limit"
+    ([loading] max_steps) or "travel limit" ([loading] strain_limit x D).  A run that ended at a limit has
+    no peak (``peak_reached`` false): the largest load is where the run was cut off, not a strength, so
+    ``bts_mpa``, ``peak_force_kn`` and ``peak_displacement_mm`` are NaN (null in summary.json);
+    ``largest_force_kn`` and ``largest_displacement_mm`` are the curve's largest load and its travel either way."""
+    if end not in RUN_ENDS:
+        raise ValueError(f"end must be one of {', '.join(RUN_ENDS)}, got {end!r}")
     force = np.asarray(curve["force_kN"], float)
     broken = np.asarray(curve["broken_beams"], float)
     nan = float("nan")
@@ -426,12 +438,19 @@ def summarize(setup: BrazilianSetup, curve: dict, steps: int, wall_seconds: floa
     window = loading_window(force, broken, k)
     ci = int(np.argmax(broken >= CI_FRACTION * broken[k])) if n and broken[k] > 0 else None
     ratio = curve["centre_stress_MPa"][window] / curve["bts_stress_MPa"][window]
-    peak = float(force[k]) if n else nan
+    largest = float(force[k]) if n else nan
+    largest_at = float(curve["displacement_mm"][k]) if n else nan
+    reached = end == RUN_ENDS[0]
+    peak = largest if reached else nan
     state = final_state
     return {
         "bts_mpa": float(setup.splitting_stress(peak * 1e3) / 1e6),
         "peak_force_kn": peak,
-        "peak_displacement_mm": float(curve["displacement_mm"][k]) if n else nan,
+        "peak_displacement_mm": largest_at if reached else nan,
+        "peak_reached": reached,
+        "end": end,
+        "largest_force_kn": largest,
+        "largest_displacement_mm": largest_at,
         "crack_initiation_force_kn": float(force[ci]) if ci is not None else nan,
         "centre_stress_ratio": float(np.median(ratio)) if len(ratio) else nan,
         "diameter_m": setup.diameter,
@@ -447,12 +466,25 @@ def summarize(setup: BrazilianSetup, curve: dict, steps: int, wall_seconds: floa
         "wall_seconds": wall_seconds,
         "quasi_static_error": quasi_static_error(curve["force_top_kN"], curve["force_bottom_kN"], window),
         "parameters": {sec: dict(vals) for sec, vals in setup.config.sections.items()},
-        "units": ("bts_mpa MPa (2 P_max / (pi D t), P the mean of the two platens' forces), forces kN, "
+        "units": ("bts_mpa MPa (2 P_max / (pi D t), P the mean of the two platens' forces; null when the run ended "
+                  "at a limit before the peak: peak_reached false, see end), forces kN, "
                   "displacements mm, diameter_m and thickness_m m, dt_s and wall_seconds s; quasi_static_error, "
                   "broken_fraction and broken_central_fraction fractions; central_band_ratio broken beams per unit "
                   "face area inside |x| < D/4 over their mean over the face; centre_stress_ratio the measured horizontal stress at "
                   "the centre over 2 P / (pi D t)"),
     }
+
+
+def no_peak_status(setup: BrazilianSetup, summary: dict) -> str:
+    """The status of a run that ended at a limit (``summary["end"]``) before its load fell from a peak."""
+    ld = setup.config["loading"]
+    key = "max_steps" if summary["end"] == "step limit" else "strain_limit"
+    limit = f"{ld['max_steps']} steps" if key == "max_steps" else f"{ld['strain_limit']:g} x D"
+    travel = summary["steps"] * setup.speed * float(setup.params.dt) * 1e3
+    return (f"no peak: the run ended at its {summary['end']} ([loading] {key} = {limit}: {summary['steps']} steps, "
+            f"platen travel {travel:.4g} mm) before the load fell from a peak; the largest load, "
+            f"{summary['largest_force_kn']:.4g} kN at {summary['largest_displacement_mm']:.4g} mm, is where the run was "
+            f"cut off, not a strength (no BTS); raise [loading] {key}")
 
 
 # ---------------------------------------------------------------- the run
@@ -469,7 +501,8 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
     ld = cfg["loading"]
     every = setup.curve_every
     dt = float(setup.params.dt)
-    max_steps = min(setup.steps_to(ld["strain_limit"] * setup.diameter), int(np.ceil(ld["max_steps"] / every) * every))
+    travel_steps = setup.steps_to(ld["strain_limit"] * setup.diameter)
+    max_steps = min(travel_steps, int(np.ceil(ld["max_steps"] / every) * every))
     points: list[CurvePoint] = []
     peak = [0.0, 0.0]  # force (N), displacement (m)
     writer = None
@@ -490,10 +523,13 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
         return (f"travel={p.displacement * 1e3:.4f} mm force={force / 1e3:.3f} kN peak={peak[0] / 1e3:.3f} kN "
                 f"broken={int(p.broken)}")
 
+    fired = [False]  # the stop criterion ended the run (else it ended at max_steps or the travel limit)
+
     def until(s, meas):
         p = points[-1]
         force = 0.5 * (p.force_top + p.force_bottom)
-        return p.displacement > peak[1] and bool(softened(force, p.broken, peak[0], ld["stop_fraction"]))
+        fired[0] = p.displacement > peak[1] and bool(softened(force, p.broken, peak[0], ld["stop_fraction"]))
+        return fired[0]
 
     try:
         res = runner.run(setup.model, setup.params, setup.state, max_steps, every,
@@ -518,8 +554,11 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
             writer.abort()
         raise
     curve = curve_columns(setup, points)
-    summary = summarize(setup, curve, res.steps, res.wall_seconds, res.state)
+    end = RUN_ENDS[0] if fired[0] else ("travel limit" if res.steps >= travel_steps else "step limit")
+    summary = summarize(setup, curve, res.steps, res.wall_seconds, res.state, end=end)
     message = judge_quasi_static(summary, "Brazilian test: top and bottom platen forces", setup.speed, quasi_static)
+    if not summary["peak_reached"]:
+        summary["status"] = no_peak_status(setup, summary)
     result = BrazilianResult(curve, summary, setup, res.state, res.steps, res.wall_seconds)
     if out_dir is not None:
         if writer is not None:
@@ -635,6 +674,9 @@ def plot_cracks(result: BrazilianResult, path: str):
 def run_command(args) -> int:
     """``bpmjax brazilian``: 0 done, 4 not quasi-static (outputs written; ``--allow-dynamic`` makes it 0).
 
+    A run that ends at [loading] max_steps or strain_limit before its peak exits 0 with its outputs (the curve so
+    far) and a warning naming the limit: no BTS is printed or written (summary.json: ``peak_reached`` false).
+
     Bad input raises ``InputError`` (the caller prints one line and exits with code 2)."""
     prepare_out_dir(args.out, overwrite=args.overwrite, outputs=OUTPUTS)
     cfg = load_config(args.config, overrides=PAPER_PRESET if args.paper else None)
@@ -655,10 +697,13 @@ def run_command(args) -> int:
         print(f"bpmjax: warning: {w.message}", file=sys.stderr)
     s = res.summary
     qs = s["quasi_static_error"]
-    print(f"BTS = {s['bts_mpa']:.3f} MPa (P_max = {s['peak_force_kn']:.4f} kN), broken beams = "
-          f"{s['broken_fraction'] * 100:.1f} %, quasi-static error = "
+    bts = (f"BTS = {s['bts_mpa']:.3f} MPa (P_max = {s['peak_force_kn']:.4f} kN)" if s["peak_reached"] else
+           f"no BTS (no peak: largest load {s['largest_force_kn']:.4f} kN at the {s['end']})")
+    print(f"{bts}, broken beams = {s['broken_fraction'] * 100:.1f} %, quasi-static error = "
           f"{'n/a' if not np.isfinite(qs) else f'{qs * 100:.1f} %'}, {s['steps']} steps in {s['wall_seconds']:.1f} s")
     print(f"wrote {args.out}/{', '.join(OUTPUTS)}")
+    if not s["peak_reached"]:  # the outputs hold the curve so far; the status says which limit to raise
+        print(f"bpmjax: warning: {s['status']}", file=sys.stderr)
     if failed is not None:
         print(f"bpmjax: error: {failed} (the outputs are written, status 'not quasi-static'; pass --allow-dynamic to "
               f"accept a dynamic test)", file=sys.stderr)
