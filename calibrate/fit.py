@@ -803,6 +803,12 @@ class Fitter:
             t = self.tension_run(values)
             n_new = self._count_tension(values)
             state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
+            if not (math.isfinite(t["bts_mpa"]) and t["bts_mpa"] > 0):
+                # a disc cut off before its peak (calibrate.tension: no peak, no BTS) gives nothing to step on
+                self.log(f"tension run {n + 1}: no BTS (the Brazilian disc reached no peak within its step budget); "
+                         f"the scaling stage's point is kept")
+                values = start
+                break
             r, x = math.log(t["bts_mpa"] / target), math.log(values["strain_threshold"])
             self.log(f"tension run {n + 1}: BTS = {t['bts_mpa']:.2f} MPa (target {target:g}) at strain threshold "
                      f"{values['strain_threshold']:.4g}, Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")

@@ -36,7 +36,8 @@ import jax
 from bpmjax.core import engine
 from bpmjax.io.config import record_step_limit
 from bpmjax.scenes import brazilian as bz
-from bpmjax.scenes.ucs import N_PLATENS, UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static
+from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static,
+                               similar_critical_steps)
 
 from .ensemble import add_seed_figures, default_threads, distinct_seeds, run_members, seed_model
 
@@ -123,8 +124,7 @@ def with_params(setup: bz.BrazilianSetup, params) -> bz.BrazilianSetup:
     mechanism's, with its damping reduction: the viscous damping x sqrt(lambda) keeps the damping ratio) is
     divided by sqrt(lambda), as the candidate's dt is; the runner's messages quote dt against it."""
     speed = float(-np.asarray(params.walls.velocity)[1, 2])  # the top platen (wall 1), moving down
-    lam = float(np.asarray(params.beam_youngs_modulus)[0]) / float(np.asarray(setup.params.beam_youngs_modulus)[0])
-    critical = {k: float(v) / math.sqrt(lam) for k, v in setup.critical_time_step.items()}
+    critical = similar_critical_steps(setup.critical_time_step, setup.params, params)
     return dataclasses.replace(setup, params=params, state=engine.init(setup.model, params, setup.state.position),
                                speed=speed, critical_time_step=critical)
 

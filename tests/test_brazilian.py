@@ -152,6 +152,19 @@ def test_too_fast_exits_4_with_outputs(tiny, capsys):
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_no_peak_within_max_steps_exits_4_without_a_bts(tiny, capsys):
+    """Cut off by [loading] max_steps long before the peak (the default run's peak takes thousands of steps): the
+    command writes its outputs, prints no BTS and exits 4 (goal not reached), naming the limit to raise."""
+    config = tiny["root"] / "short.toml"
+    config.write_text(TINY + "\n[loading]\nmax_steps = 200\n")
+    out = tiny["root"] / "short"
+    assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == bz.EXIT_NOT_QUASI_STATIC
+    captured = capsys.readouterr()
+    assert "no peak" in captured.err and "[loading] max_steps" in captured.err and "BTS =" not in captured.out
+    s = _strict_json(out / "summary.json")
+    assert s["peak_reached"] is False and s["bts_mpa"] is None and s["end"] == "step limit"
+
+
 def _slow_disc(precision, spacings_per_step):
     """The tiny disc in ``precision`` with its top platen moving ``spacings_per_step`` x the float32 spacing of
     the disc's largest coordinate per step (the calibration's Brazilian check moves it 0.65 spacings a step)."""

@@ -235,3 +235,17 @@ def test_sweep_member_agrees_with_the_single_run_in_float32(base):
     assert res.status[0] == 0, res.messages[0]
     for key in ("ucs_mpa", "peak_strain", "young_gpa"):
         assert res.metrics[key][0] == pytest.approx(base.summary[key], rel=3e-3), key
+
+
+def test_a_candidates_critical_steps_follow_its_time_step(base):
+    """A candidate at 4x the beam modulus (similarity: every stiffness x 4, masses the same) has half the base's
+    critical steps, as its dt is half the base's: the runner's messages quote dt against its own steps."""
+    from bpmjax.scenes.ucs import candidate_params
+
+    setup = base.setup
+    e = float(np.asarray(setup.params.beam_youngs_modulus)[0])
+    cand = setup.with_params(candidate_params(setup, {"youngs_modulus": 4.0 * e}))
+    assert float(cand.params.dt) == pytest.approx(0.5 * float(setup.params.dt), rel=1e-12)
+    assert set(cand.critical_time_step) == set(setup.critical_time_step)
+    for k, v in setup.critical_time_step.items():
+        assert cand.critical_time_step[k] == pytest.approx(0.5 * v, rel=1e-12), k

@@ -49,7 +49,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from bpmjax.core.safemath import dot, safe_divide, safe_norm, safe_sqrt
+from bpmjax.core.safemath import safe_divide, safe_norm, safe_sqrt
 
 _SQRT_5_6 = math.sqrt(5.0 / 6.0)
 
@@ -128,11 +128,14 @@ def hertz_mindlin_law(normal, overlap, contact_velocity, history, active,
     gamma_n = -2.0 * _SQRT_5_6 * b * safe_sqrt(s_n * m_star)
     gamma_t = -2.0 * _SQRT_5_6 * b * safe_sqrt(s_t * m_star)
 
-    v_n = dot(contact_velocity, normal)
+    # the reductions stay jnp.sum, not safemath.dot: written out, the 1-ulp change of v_n moved the UCS of
+    # tests/test_ucs.py's float32 run by 0.05 % and of its sweep member by 0.4 % (a test of two roads at 0.3 %):
+    # the peak's beam-break avalanche is that sensitive to round-off here; kept as it was measured
+    v_n = jnp.sum(contact_velocity * normal, axis=-1)
     v_t = contact_velocity - v_n[..., None] * normal
     f_n = (4.0 / 3.0) * e_star * sqrt_rd * delta - gamma_n * v_n
 
-    xi = history - dot(history, normal, keepdims=True) * normal
+    xi = history - jnp.sum(history * normal, axis=-1, keepdims=True) * normal
     xi_p = jnp.where(touch[..., None], xi, 0.0)
     xi = xi + v_t * dt
     f_t = -s_t[..., None] * xi - gamma_t[..., None] * v_t
@@ -147,22 +150,22 @@ def hertz_mindlin_law(normal, overlap, contact_velocity, history, active,
     f_t = jnp.where(touch[..., None], f_t, 0.0)
     xi = jnp.where(touch[..., None], xi, 0.0)
     energy = jnp.where(touch, (8.0 / 15.0) * e_star * sqrt_rd * delta**2
-                       + 0.5 * s_t * dot(xi, xi), 0.0)
+                       + 0.5 * s_t * jnp.sum(xi * xi, axis=-1), 0.0)
     # the dissipative parts (unused outputs cost nothing under jit): the viscous force, and the energy
     # the cap removed from the spring (the spring alone carries the capped force: no damping then)
     damp_t = jnp.where((touch & ~slip)[..., None], -gamma_t[..., None] * v_t, 0.0)
     damp = jnp.where(touch[..., None], (-gamma_n * v_n)[..., None] * normal, 0.0) + damp_t
     # the cap's work: the spring's slip xi_trial - xi against its mean force over the step,
     # S_t (xi_p + xi) / 2 (the load at each end of the step drives half the step's motion)
-    slip_energy = jnp.where(touch & slip, 0.5 * s_t * dot(xi_trial - xi, xi + xi_p), 0.0)
+    slip_energy = jnp.where(touch & slip, 0.5 * s_t * jnp.sum((xi_trial - xi) * (xi + xi_p), axis=-1), 0.0)
     # the spring's energy at the end of the previous step (its overlap from this one and the separation
     # rate) less the projected spring's at this overlap: lost without work
     delta_old = jnp.where(active, jnp.maximum(overlap + v_n * dt, 0.0), 0.0)
     s_t_old = 8.0 * g_star * safe_sqrt(r_star * delta_old)
-    unworked = 0.5 * (s_t_old * dot(history, history) - s_t * dot(xi_p, xi_p))
+    unworked = 0.5 * (s_t_old * jnp.sum(history * history, axis=-1) - s_t * jnp.sum(xi_p * xi_p, axis=-1))
     # and the work the spring's force did on this step's motion v_t dt = xi_trial - xi_p over its change
     # of stiffness: half of the motion is driven by the load before it, -S_t' xi_p, not -S_t xi_p
-    unworked = unworked + 0.5 * (s_t_old - s_t) * dot(xi_trial - xi_p, xi_p)
+    unworked = unworked + 0.5 * (s_t_old - s_t) * jnp.sum((xi_trial - xi_p) * xi_p, axis=-1)
     unworked = jnp.where(active, unworked, 0.0)
     return ContactLoad(force=f_n[..., None] * normal + f_t, tangential=f_t,
                        history=xi, energy=energy, damping=damp, damping_tangential=damp_t, slip=slip_energy,

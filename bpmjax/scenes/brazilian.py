@@ -61,7 +61,7 @@ from bpmjax.scenes.plan import Plan, build
 from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, QuasiStaticError, UCSConfig, config_toml,
                                contact_modulus, judge_quasi_static, softened, write_curve)
 
-#: the command's exit code of a test that is not quasi-static (as ``bpmjax ucs``)
+#: the command's exit code of a test that did not reach its goal (as ``bpmjax ucs``): not quasi-static, or no peak
 EXIT_NOT_QUASI_STATIC = 4
 #: a float32 disc whose top platen moves less than this many float32 spacings of the disc's coordinates per step
 #: is heated by the rounding of its positions (see :func:`roundoff_note`): measured on 96- and 104-sphere float32
@@ -672,10 +672,12 @@ def plot_cracks(result: BrazilianResult, path: str):
 
 # ---------------------------------------------------------------- the command
 def run_command(args) -> int:
-    """``bpmjax brazilian``: 0 done, 4 not quasi-static (outputs written; ``--allow-dynamic`` makes it 0).
+    """``bpmjax brazilian``: 0 done, 4 goal not reached (outputs written): not quasi-static (``--allow-dynamic``
+    accepts it), or no peak.
 
-    A run that ends at [loading] max_steps or strain_limit before its peak exits 0 with its outputs (the curve so
-    far) and a warning naming the limit: no BTS is printed or written (summary.json: ``peak_reached`` false).
+    A run that ends at [loading] max_steps or strain_limit before its peak exits 4 with its outputs (the curve so
+    far) and a message naming the limit to raise: no BTS is printed or written (summary.json: ``peak_reached``
+    false), since a command that did not measure what it is for must say so in its exit code.
 
     Bad input raises ``InputError`` (the caller prints one line and exits with code 2)."""
     prepare_out_dir(args.out, overwrite=args.overwrite, outputs=OUTPUTS)
@@ -702,10 +704,11 @@ def run_command(args) -> int:
     print(f"{bts}, broken beams = {s['broken_fraction'] * 100:.1f} %, quasi-static error = "
           f"{'n/a' if not np.isfinite(qs) else f'{qs * 100:.1f} %'}, {s['steps']} steps in {s['wall_seconds']:.1f} s")
     print(f"wrote {args.out}/{', '.join(OUTPUTS)}")
-    if not s["peak_reached"]:  # the outputs hold the curve so far; the status says which limit to raise
-        print(f"bpmjax: warning: {s['status']}", file=sys.stderr)
     if failed is not None:
         print(f"bpmjax: error: {failed} (the outputs are written, status 'not quasi-static'; pass --allow-dynamic to "
               f"accept a dynamic test)", file=sys.stderr)
+        return EXIT_NOT_QUASI_STATIC
+    if not s["peak_reached"]:  # the outputs hold the curve so far; the status says which limit to raise
+        print(f"bpmjax: error: {s['status']} (the outputs are written)", file=sys.stderr)
         return EXIT_NOT_QUASI_STATIC
     return 0

@@ -54,6 +54,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import warnings
 from typing import Any, NamedTuple
@@ -279,11 +280,23 @@ class UCSSetup:
         return int(np.ceil(n / self.curve_every) * self.curve_every)
 
     def with_params(self, params) -> "UCSSetup":
-        """The same test with other parameters (a candidate): the state at rest re-evaluated for them."""
+        """The same test with other parameters (a candidate): the state at rest re-evaluated for them, and the
+        critical time steps theirs (:func:`similar_critical_steps`; the runner's messages quote dt against them)."""
 
         speed = float(-np.asarray(params.walls.velocity)[1, 2])
         return dataclasses.replace(self, params=params, state=engine.init(self.model, params, self.state.position),
-                                   speed=speed)
+                                   speed=speed,
+                                   critical_time_step=similar_critical_steps(self.critical_time_step, self.params, params))
+
+
+def similar_critical_steps(critical: dict, base_params, params) -> dict:
+    """The critical time steps (s) of a candidate ``params`` made from ``base_params`` by similarity
+    (:func:`candidate_params`): every stiffness x lambda = E_b / E_b,base with the masses unchanged, and the
+    viscous damping x sqrt(lambda), so each mechanism's step (its damping reduction included) / sqrt(lambda),
+    as the candidate's dt is.  A candidate's diameter ratio changes the beams' bending stiffness apart from
+    lambda; the set-ups that change it rebuild their base at that ratio first (``calibrate.tension``)."""
+    lam = float(np.asarray(params.beam_youngs_modulus)[0]) / float(np.asarray(base_params.beam_youngs_modulus)[0])
+    return {k: float(v) / math.sqrt(lam) for k, v in critical.items()}
 
 
 def contact_modulus(cfg: UCSConfig) -> float:
