@@ -236,7 +236,7 @@ def auto_batch_size(setup, n_points: int, curve_every: int, gradients: bool = Fa
     On CPU: one member per device.  There a member's step is compute-bound on one core, and a ``vmap``
     of several members per device costs more per member than one alone once beams break and the
     members' contacts differ (``benchmarks/bench_sweep.py``, 412 spheres to 0.4 % strain, 2 cores, one
-    device per core, load ~1: 2.98 members/s at one member per device, 2.25 at 2, 2.18 at 8, 2.15 at 16).
+    device per core, load 1-1.8: 3.30 members/s at one member per device, 2.53 at 2, 2.31 at 8, 2.19 at 16).
     """
     if jax.devices()[0].platform == "cpu":
         return n_devices
