@@ -60,6 +60,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(HERE, "results"), help="directory for tension.json")
     args = ap.parse_args(argv)
 
+    import jax
+
+    # a script, not the library: the check's disc runs in float64 where float32 cannot resolve its slow platen
+    # (calibrate.tension), as under bpmjax-calibrate
+    jax.config.update("jax_enable_x64", True)
     from bpmjax.scenes.ucs import load_config
     from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.tension import TensionCheck

@@ -341,7 +341,8 @@ class Sweeper:
     def _build(self):
         fn = jax.vmap(self._member, axis_name=AXIS)
         if self.mesh is not None:
-            # each device its own members' vmap, decisions shared within the device (module docstring)
+            # each device its own members' vmap, decisions shared within the device (module docstring); no
+            # replication check (check_vma): every output is per member, split like the inputs
             fn = jax.shard_map(fn, mesh=self.mesh, in_specs=PartitionSpec(DEVICE_AXIS),
                                out_specs=PartitionSpec(DEVICE_AXIS), check_vma=False)
         return jax.jit(fn)

@@ -154,11 +154,13 @@ def test_too_fast_exits_4_with_outputs(tiny, capsys):
 
 def test_no_peak_within_max_steps_exits_4_without_a_bts(tiny, capsys):
     """Cut off by [loading] max_steps long before the peak (the default run's peak takes thousands of steps): the
-    command writes its outputs, prints no BTS and exits 4 (goal not reached), naming the limit to raise."""
+    command writes its outputs, prints no BTS and exits 4 (goal not reached), naming the limit to raise.
+    (--allow-dynamic: 200 steps are too few for the platens' forces to agree, which alone would also exit 4.)"""
     config = tiny["root"] / "short.toml"
     config.write_text(TINY + "\n[loading]\nmax_steps = 200\n")
     out = tiny["root"] / "short"
-    assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet"]) == bz.EXIT_NOT_QUASI_STATIC
+    assert cli_main(["brazilian", "--config", str(config), "--out", str(out), "--quiet",
+                     "--allow-dynamic"]) == bz.EXIT_NOT_QUASI_STATIC
     captured = capsys.readouterr()
     assert "no peak" in captured.err and "[loading] max_steps" in captured.err and "BTS =" not in captured.out
     s = _strict_json(out / "summary.json")
