@@ -99,11 +99,10 @@ def child(args):
     import numpy as np
     from jax.profiler import ProfileData
 
-    from bench_contact_stage import block, setup, time_step
+    from bench_contact_stage import E_BEAM, block, compression_velocity, setup, time_step
     from bpmjax import native
     from bpmjax.core import engine
     from bpmjax.core.build import make_params
-    from bench_contact_stage import E_BEAM, compression_velocity
 
     x, r, pairs = block(args.n)
     # --tiny: the dt bench_contact_stage measured for this lattice (0.5 x its critical step; the spacing and

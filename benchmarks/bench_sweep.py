@@ -89,7 +89,9 @@ def main(argv=None):
     # the same single runs, one thread per core (jitted calls release the GIL)
     import concurrent.futures
 
-    workers = max(1, len(os.sched_getaffinity(0)))
+    from calibrate.ensemble import default_threads
+
+    workers = default_threads()
     with concurrent.futures.ThreadPoolExecutor(workers) as pool:
         t0 = time.perf_counter()
         list(pool.map(lambda i: jax.block_until_ready(single({k: jnp.asarray(table[k][i]) for k in names})),

@@ -73,6 +73,7 @@ from bpmjax.scenes.ucs import (CURVE_COLUMNS, build_ucs, config_toml, load_confi
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import soft_metrics
 
+from .ensemble import default_threads
 from .simulator import UCSProblem
 
 AXIS = "members"
@@ -180,10 +181,7 @@ def use_cpu_cores(n: int | None = None) -> int:
     if os.environ.get("JAX_NUM_CPU_DEVICES") or "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return 0
     if n is None:
-        try:
-            n = len(os.sched_getaffinity(0))
-        except AttributeError:  # not on Linux
-            n = os.cpu_count() or 1
+        n = default_threads()
     if n <= 1:
         return 0
     try:

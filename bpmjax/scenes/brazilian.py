@@ -707,6 +707,6 @@ def run_command(args) -> int:
     if failed is not None:
         print(f"bpmjax: error: {failed} (the outputs are written, status 'not quasi-static'; pass --allow-dynamic to "
               f"accept a dynamic test)", file=sys.stderr)
-    if not s["peak_reached"]:  # the outputs hold the curve so far; the no-peak message says which limit to raise
-        print(f"bpmjax: error: {no_peak_status(setup, s)} (the outputs are written)", file=sys.stderr)
+    if not s["peak_reached"]:  # the outputs hold the curve so far; the status (run_brazilian's) names the limit to raise
+        print(f"bpmjax: error: {s['status']} (the outputs are written)", file=sys.stderr)
     return EXIT_NOT_QUASI_STATIC if failed is not None or not s["peak_reached"] else 0
