@@ -72,7 +72,8 @@ def _cmd_fit(args) -> int:
     fit = [k for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "diameter_ratio", "weibull_modulus")
            if k in args.fit.split(",")]
     opts = FitOptions(fit=fit, iterations=args.iterations, seeds=args.seeds, threads=args.threads,
-                      tension_runs=args.tension_runs, uncertainty=not args.no_uncertainty)
+                      tension_runs=args.tension_runs, uncertainty=not args.no_uncertainty, method=args.method,
+                      feature_runs=args.feature_runs)
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
           + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
@@ -177,9 +178,10 @@ def build_parser() -> argparse.ArgumentParser:
             "Fit beam modulus, strain and angle thresholds (and the diameter ratio for Poisson's ratio) so that a "
             "simulated UCS test (and, for a bts_mpa target, a Brazilian test) matches the lab. Inputs: a curve (CSV: "
             "axial_strain or axial_strain_percent, axial_stress_MPa, optional lateral_strain), summary targets (TOML "
-            "[targets], or KEY=VALUE pairs: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa, crack_initiation_ratio), "
-            "or a shipped rock (--rock). crack_initiation_ratio (sigma_ci / UCS, in (0, 1]) is judged and reported but "
-            "no stage fits it (see docs/calibration.md). With no "
+            "[targets], or KEY=VALUE pairs: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa, crack_initiation_ratio, "
+            "peak_lateral_strain (extension negative), post_peak_modulus_gpa), "
+            "or a shipped rock (--rock). crack_initiation_ratio (sigma_ci / UCS, in (0, 1]) is judged and reported; "
+            "only the Gauss-Newton stage fits it (see docs/calibration.md). With no "
             "inputs: Lac du Bonnet granite on the default specimen. Every hard check is the mean over --seeds "
             "disorder seeds (default 8), each target judged on the mean of the seeds' figures. Outputs in DIR: "
             "params.json (values, and +- 1 sd or 'not identifiable' for each fitted parameter), summary.json "
@@ -202,7 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "means of the curves' E, nu, UCS and peak strain, their standard deviation the lab scatter "
                         "in the parameters' uncertainty, and the curve term the mean curve")
     f.add_argument("--targets", help="summary targets: a TOML file ([targets] young_gpa / poisson / ucs_mpa / peak_strain / "
-                   "bts_mpa / crack_initiation_ratio) or KEY=VALUE pairs, e.g. 'young_gpa=69, ucs_mpa=200, "
+                   "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa) or KEY=VALUE pairs, e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
                    "judged, not fitted by any stage)")
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
@@ -211,7 +213,15 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--fit", type=_fit_names, default="youngs_modulus,strain_threshold,angle_threshold,diameter_ratio",
                    help="comma-separated parameters to fit (youngs_modulus, strain_threshold, angle_threshold, "
                    "diameter_ratio, weibull_modulus)")
-    f.add_argument("--iterations", type=_positive_int, default=12, help="gradient iterations at most (default 12)")
+    f.add_argument("--iterations", type=_positive_int, default=12,
+                   help="stage-3 iterations at most: Gauss-Newton steps or gradient iterations (default 12)")
+    f.add_argument("--method", choices=("auto", "gauss-newton", "gradient"), default="auto",
+                   help="what fits the targets the scalings leave (peak strain, lateral strain at the peak, post-peak "
+                   "modulus, ...): gauss-newton (damped, on the seed mean, central-difference Jacobian with the same "
+                   "seeds), gradient (Adam through the run), or auto (default): gauss-newton for summary targets, "
+                   "gradient for a lab curve")
+    f.add_argument("--feature-runs", type=_positive_int, default=24,
+                   help="hard checks (each a --seeds ensemble) at most for the Gauss-Newton stage (default 24)")
     f.add_argument("--seeds", type=_positive_int, default=8,
                    help="disorder realisations of every hard check (default 8): the config's [beams] seed and the next "
                    "K-1, the same ones throughout; each metric judged is the mean over them, reported with its spread "

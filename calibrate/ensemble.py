@@ -37,7 +37,8 @@ from bpmjax.core.build import weibull_draws
 from bpmjax.scenes.ucs import CURVE_COLUMNS, judge_quasi_static, run_ucs, summarize
 
 #: the metrics of a member's summary whose spread over the seeds is reported
-SPREAD_METRICS = ("young_gpa", "young_secant_gpa", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_mpa")
+SPREAD_METRICS = ("young_gpa", "young_secant_gpa", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_mpa",
+                  "peak_lateral_strain", "post_peak_modulus_gpa")
 
 
 def default_threads() -> int:

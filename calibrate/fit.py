@@ -15,7 +15,13 @@ The fit runs in three stages, each using what the physics gives for free:
    hard model, starting from that Jacobian, meets E and UCS in a few hard runs (the
    Jacobian only has to learn how far pre-peak damage couples E to k), first at the config's
    platen speed, then quasi-statically from the best point found.
-3. **Shape by gradients** (when the targets are not met yet, or a curve is given).
+3. **What the scalings leave, summary targets: Gauss-Newton on the seed mean** (``Fitter.fit_features``;
+   ``FitOptions.method`` "auto" or "gauss-newton").  Damped Gauss-Newton in the logs of E_b, the thresholds and
+   the Weibull modulus on every judged target but Poisson's ratio (peak strain, the crack initiation ratio, the
+   lateral strain at the peak, ...), in units of their tolerances, with the derivative chosen by measurement:
+   central differences of the K-seed mean with common seeds (E_b's column by similarity, no run), then Broyden
+   updates; every run a hard check.
+3'. **Shape by gradients** (a lab curve, or ``method="gradient"``).
    Adam (optax, clipped) on the unconstrained thresholds (and optionally the Weibull
    modulus) through the UCS run, E_b kept at the best closed-form factor inside the loss
    (E target: E_b * E_t/E_sim; curve: the least-squares stress factor) and corrected by
@@ -77,25 +83,29 @@ from . import sensitivity as sens
 from .ensemble import SeedEnsemble
 from .tension import TensionCheck
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
-from .targets import TargetError, crack_initiation_ratio_of, seed_crack_initiation_ratios
+from .targets import METRICS, TargetError, crack_initiation_ratio_of, seed_crack_initiation_ratios
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio")
 NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
-# targets that are judged (report, status, exit code) but that no stage aims at: sigma_ci / UCS does not move
-# with E_b (similarity: every stress alike), would not move with both thresholds x k in a linear network (sigma_ci
-# and UCS alike), and the gradient stage's loss has no term for it; what moves it on the real specimen (the angle
-# threshold: measured d log(sigma_ci/UCS) / d log theta_th = 0.42 at the main job's point, the strain threshold
-# -0.006) is set by UCS already.  A check that misses one scores by the other targets alone, plus 1 (``Fitter.score``):
+# targets that are judged (report, status, exit code) but that only the Gauss-Newton stage aims at: sigma_ci / UCS
+# does not move with E_b (similarity: every stress alike), would not move with both thresholds x k in a linear
+# network (sigma_ci and UCS alike), and the gradient stage's loss has no term for it; what moves it on the real
+# specimen (the angle threshold: measured d log(sigma_ci/UCS) / d log theta_th = 0.42 at the main job's point, the
+# strain threshold -0.006) is set by UCS already when only E and UCS are fitted.  A check that misses one scores by
+# the other targets alone, plus 1 (``Fitter.score``):
 # among the checks that miss it the best on E, UCS, ... is returned, not the one seed noise brought closest to it.
 # It enters the Laplace covariance through its sensitivity row (``calibrate.sensitivity``).
 JUDGED_ONLY = ("crack_initiation_ratio",)
+# the figures of a summary that scale with E_b (similarity: every stress alike; strains and ratios do not move)
+SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crack_initiation_mpa", "post_peak_modulus_gpa")
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
+MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
 # the least |d log BTS / d log strain_threshold| the tension stage steps on (below it BTS is set by something else)
 MIN_TENSION_SLOPE = 0.1
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
-               "bts_mpa": "BTS", "crack_initiation_ratio": "crack initiation / UCS"}
+               "bts_mpa": "BTS", "crack_initiation_ratio": "crack initiation / UCS",
+               "peak_lateral_strain": "lateral strain at the peak", "post_peak_modulus_gpa": "post-peak modulus"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 # measured on the gauge, the default job's specimen gives Poisson's ratios 0.37 (1/12) to 0.24 (1/3) and 0.14 (1/2);
 # 1/2 is the stubbiest beam kept (Euler-Bernoulli beams neglect shear deformation, which grows with d/L)
@@ -127,6 +137,10 @@ class FitOptions:
     # one hard check per fitted threshold / Weibull parameter)
     uncertainty: bool = True
     tension_runs: int = 4  # Brazilian checks at most for the strain threshold (a BTS target; calibrate.tension)
+    # what fits the targets the scalings leave (stage 3): "gauss-newton" on the seed mean (summary targets), "gradient"
+    # (Adam through the run), or "auto": Gauss-Newton for summary targets, the gradient stage for a lab curve
+    method: str = "auto"
+    feature_runs: int = 24  # hard checks (K-seed ensembles) at most for the Gauss-Newton stage
 
 
 def _weight(targets, key) -> float:
@@ -593,9 +607,13 @@ class Fitter:
         fix = young_t / young
         values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
         predicted = dict(summary)
-        for k in ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crack_initiation_mpa"):
+        for k in SIMILAR_STRESSES:
             if k in summary:
                 predicted[k] = summary[k] * fix
+        for k in ("seed_metrics", "seed_spread"):  # the seeds' stresses scale alike
+            if isinstance(summary.get(k), dict):
+                predicted[k] = {m: (np.asarray(v, float) * fix).tolist() if m in SIMILAR_STRESSES else v
+                                for m, v in summary[k].items()}
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
         return state, fix, state.checks[-1]
 
@@ -833,6 +851,136 @@ class Fitter:
         state = state._replace(values=values, speed_factor=best["speed_factor"] if best is not None else state.speed_factor)
         state, _ = self._hard(state, values, f"tension run {n + 1}: UCS and BTS")
         return state
+
+    # ------------------------------------------------------------ stage 3 (summary targets): Gauss-Newton
+    def feature_targets(self, reachable=None) -> list:
+        """The judged targets the Gauss-Newton stage fits: all but Poisson's ratio (the diameter ratio, stage 1).  The
+        crack initiation ratio, which no other stage aims at, is among them: d log(sigma_ci / UCS) / d log eps_th =
+        +0.54 and / d log theta_th = -0.42 where both terms of the breakage measure act (measured: 242 spheres, 8
+        seeds, eps_th 0.3 x the default), the feature that sees the thresholds' ratio most."""
+        return [k for k in self._judged(reachable) if k != "poisson"]
+
+    def stage3(self) -> str:
+        """"gauss-newton" or "gradient": the stage that fits what the scalings leave (``options.method``)."""
+        m = self.options.method
+        if m not in ("auto", "gauss-newton", "gradient"):
+            raise ValueError(f"FitOptions.method must be 'auto', 'gauss-newton' or 'gradient'; got {m!r}")
+        if m == "auto":
+            return "gradient" if self.curve is not None else "gauss-newton"
+        return m
+
+    def residuals(self, summary: dict, keys) -> np.ndarray:
+        """sqrt(weight) log(achieved / target) / tolerance of the targets ``keys`` in a check's summary (NaN where a
+        figure is not defined or has the other sign)."""
+        out = []
+        for k in keys:
+            ratio = self.achieved(summary, k) / getattr(self.targets, k)
+            out.append(math.sqrt(_weight(self.targets, k)) * math.log(ratio) / _tolerance(self.targets, k)
+                       if ratio > 0 else math.nan)
+        return np.array(out)
+
+    def fit_features(self, state: FitState) -> FitState:
+        """Stage 3 for summary targets: Levenberg-Marquardt (damped Gauss-Newton) in the logs of the fitted
+        parameters on the targets' residuals in units of their tolerance, from the best check so far.
+
+        The derivative is the one chosen by measurement (issue #14 item 2, ``calibrate.sensitivity``): central
+        differences at e^+-h of the seed mean, the same seeds at every point (the straight-through derivative of a
+        hard run explodes at the first break, and one seed's difference is noise); E_b's column needs no run
+        (similarity, exact: every stress x the factor, strains and ratios unchanged).  The first Jacobian costs two
+        checks per threshold or Weibull parameter; later ones are Broyden updates from the accepted steps (E_b's
+        column kept), and a step refused after such an update has the Jacobian measured afresh at the centre; a step
+        refused with a fresh one is shortened (more damping).  Every run is a hard check, and every check's
+        E_b-by-similarity point (E met exactly) a candidate the final check verifies: the fit returns the best check
+        (``final_check``).  At most ``options.iterations`` steps and ``options.feature_runs`` checks: the next state."""
+        state = state._replace(stage="features")
+        keys = self.feature_targets(state.reachable)
+        thresholds = [n for n in self.fitted_names()
+                      if n != "weibull_modulus" or self.ucs_setup(state.values).model.spec.disorder]
+        young_t = self.scale_targets()[0] if "youngs_modulus" in self.options.fit else None
+        names = (["youngs_modulus"] if young_t is not None else []) + thresholds
+        if state.converged or not thresholds or not keys or self.options.iterations < 1:
+            return state
+        similar = np.array([1.0 if k in SIMILAR_STRESSES else 0.0 for k in keys])  # d log figure / d log E_b
+        tol = np.array([_tolerance(self.targets, k) / math.sqrt(_weight(self.targets, k)) for k in keys])
+        budget, used, h = max(0, int(self.options.feature_runs)), 0, sens.STEP
+
+        def check(values, label, quasi_static):
+            nonlocal state, used
+            state, res = self._hard(state, values, label, quasi_static=quasi_static)
+            used += 1
+            state, _, _ = self._by_similarity(state, res.summary, label, young_t)
+            return self.residuals(res.summary, keys)
+
+        def cost(r):
+            return float(r @ r) if np.all(np.isfinite(r)) else math.inf
+
+        def say(label, r):
+            self.log(f"{label}: residuals in tolerances " + ", ".join(f"{k} {x:+.2f}" for k, x in zip(keys, r))
+                     + f" (cost {cost(r):.3g})")
+
+        best = best_check(state.checks)
+        centre = dict(best["values"]) if best is not None else dict(state.values)
+        if best is not None:
+            state = state._replace(speed_factor=best["speed_factor"])
+        known = self._results.get(best["source"]) if best is not None and best["verified"] else None
+        if known is not None:  # the best check's own run: not run again
+            r0 = self.residuals(known.summary, keys)
+        else:
+            r0 = check(centre, "Gauss-Newton 0", True)
+        say("Gauss-Newton 0", r0)
+        J, fresh, mu, it = None, False, 1e-3, 0
+        while not state.converged and math.isfinite(cost(r0)) and it < self.options.iterations:
+            if J is None:
+                if used + 2 * len(thresholds) + 1 > budget:
+                    break
+                cols = [similar / tol] if young_t is not None else []
+                for n in thresholds:
+                    pair = []
+                    for sign in (1.0, -1.0):
+                        v = dict(centre)
+                        v[n] = float(np.clip(v[n] * math.exp(sign * h), *BOUNDS[n]))
+                        pair.append((check(v, f"Gauss-Newton {it}: {n} x{math.exp(sign * h):.3f}", False),
+                                     math.log(v[n] / centre[n])))
+                    (rp, xp), (rm, xm) = pair
+                    cols.append((rp - rm) / (xp - xm) if xp != xm else np.full(len(keys), math.nan))
+                J, fresh = np.stack(cols, axis=1), True
+                self.log(f"Gauss-Newton {it}: d residual / d log parameter (tolerances), rows {', '.join(keys)}, "
+                         f"columns {', '.join(names)}: " + "; ".join(" ".join(f"{x:+.3g}" for x in row) for row in J))
+                if state.converged:
+                    break
+            if used + 1 > budget:
+                break
+            ok = np.all(np.isfinite(J), axis=1) & np.isfinite(r0)
+            A, b = J[ok], r0[ok]
+            if not len(b):
+                break
+            # damped normal equations (Marquardt's scaling, plus a floor: a direction no target sees stays put, the
+            # step lying in the span of the targets' gradients)
+            AtA = A.T @ A
+            scale = np.diag(AtA) + 1e-2 * max(float(np.mean(np.diag(AtA))), 1e-12)
+            step = -np.linalg.solve(AtA + mu * np.diag(scale), A.T @ b)
+            step *= min(1.0, MAX_FEATURE_STEP / max(float(np.max(np.abs(step))), 1e-300))  # shortened, not turned
+            it += 1
+            v = dict(centre)
+            for n, d in zip(names, step):
+                v[n] = float(np.clip(centre[n] * math.exp(d), *BOUNDS.get(n, (0.0, math.inf))))
+            dx = np.array([math.log(v[n] / centre[n]) for n in names])
+            label = f"Gauss-Newton {it}"
+            r1 = check(v, label, True)
+            self.log(f"{label}: step " + ", ".join(f"{n} x{math.exp(d):.3f}" for n, d in zip(names, dx)))
+            say(label, r1)
+            if cost(r1) < cost(r0):
+                if dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken (E_b's column is exact)
+                    J = J + np.outer((r1 - r0) - J @ dx, dx) / (dx @ dx)
+                    if young_t is not None:
+                        J[:, 0] = similar / tol
+                r0, centre, fresh, mu = r1, v, False, max(mu / 3.0, 1e-6)
+            elif fresh:
+                mu *= 10.0  # the measured Jacobian over-stepped: a shorter, more gradient-like step
+            else:
+                J = None  # an updated Jacobian led astray: measure it again at the centre
+        self.log(f"Gauss-Newton stage: {used} hard checks" + (" (its budget spent)" if used >= budget else ""))
+        return state._replace(values=centre)
 
     # ------------------------------------------------------------ stage 3: gradients
     def loss_fn(self, prob, curve=None, values=None):
@@ -1159,7 +1307,11 @@ class Fitter:
                 self.log("every target within tolerance after the scaling stages: no gradient iteration needed")
         self._tension_stage = True  # from here on (a resume included) every check carries its BTS
         if not state.converged:
-            state, _ = self.fit_gradients(state, save=save, progress=progress)
+            if self.stage3() == "gauss-newton" and state.stage != "gradient":
+                # not saved until it ends: a resume replays it from its start, its runs read back from the records
+                state = self.fit_features(state)
+            else:
+                state, _ = self.fit_gradients(state, save=save, progress=progress)
         # the answer is the best hard-checked point, never the last iterate
         state, final = self.final_check(state)
         best = best_check(state.checks)
@@ -1230,7 +1382,8 @@ class Fitter:
                   "targets": keys, "seeds": list(final.summary.get("seeds", [])), **lap,
                   "units": "matrix: d log(feature) / d log(parameter); sigma_log: standard deviation of the log "
                            "parameter (about its relative error); features: young (the target's kind), poisson, UCS, "
-                           "peak strain, crack initiation stress / UCS"}
+                           "peak strain, crack initiation stress / UCS, BTS, |lateral strain at the peak|, post-peak "
+                           "modulus"}
         return state, report
 
     def _report(self, out_dir, final, state: FitState, wall, uncertainty: dict | None = None):
@@ -1268,9 +1421,9 @@ class Fitter:
             if key == "bts_mpa" and self.tension_slope is not None:
                 entry["d_log_bts_d_log_strain_threshold"] = self.tension_slope  # as the tension stage measured it
             if key in JUDGED_ONLY and target is not None:
-                entry["fitted_by"] = ("no stage: judged and reported only (E_b leaves it unchanged, the scaling "
-                                      "stage sets the angle threshold by UCS, the gradient loss has no term for it); "
-                                      "it enters the Laplace covariance through its sensitivity row")
+                entry["fitted_by"] = ("the Gauss-Newton stage only (summary targets; E_b leaves it unchanged, the "
+                                      "scaling stage sets the angle threshold by UCS, the gradient loss has no term "
+                                      "for it); it enters the Laplace covariance through its sensitivity row")
                 if uncertainty is not None:  # how the fitted parameters move it, at the returned point
                     row = uncertainty["matrix"][uncertainty["features"].index(key)]
                     entry["d_log_d_log_parameter"] = dict(zip(uncertainty["parameters"], row))
@@ -1288,7 +1441,8 @@ class Fitter:
             status = f"failed: outside tolerance: {', '.join(missed)} (best of {len(state.checks)} hard checks: {best['source']})"
             unfitted = [k for k in missed if k in JUDGED_ONLY]
             if unfitted:
-                status += f" ({', '.join(unfitted)}: judged, but no stage fits it)"
+                status += (f" ({', '.join(unfitted)}: only the Gauss-Newton stage fits it" +
+                           (")" if self.stage3() == "gauss-newton" else "; this fit used the gradient stage)"))
         else:
             status = "converged: every reachable target within tolerance"
             if unreachable:

@@ -19,7 +19,8 @@ modulus needs no run: by similarity (exact) every stress scales with E_b and no 
 column is 1 for E and UCS and 0 for strains, ratios and Poisson's ratio.
 
 Features (rows, logs): E (the target's kind), Poisson's ratio, UCS, peak strain, the crack
-initiation ratio sigma_ci / UCS and (when the fit runs the Brazilian check) BTS.  ``S[i, j] = d log f_i / d log p_j``.
+initiation ratio sigma_ci / UCS, (when the fit runs the Brazilian check) BTS, the lateral strain at the peak
+(its magnitude) and the post-peak modulus.  ``S[i, j] = d log f_i / d log p_j``.
 
 Laplace / Gauss-Newton covariance of the log parameters: ``C = (J^T W J + I / prior^2)^-1`` over the
 targeted rows, with ``W^-1`` the covariance of the target misfit: the seed covariance of the seed-mean
@@ -40,14 +41,16 @@ from bpmjax.scenes.ucs import candidate_params
 
 from .ensemble import SeedEnsemble
 
-FEATURES = ("young", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa")
+FEATURES = ("young", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa", "peak_lateral_strain",
+            "post_peak_modulus_gpa")
 #: the target (``SummaryTargets`` attribute) of each feature that has one
 TARGET_OF = {"young": "young_gpa", "poisson": "poisson", "ucs_mpa": "ucs_mpa", "peak_strain": "peak_strain",
-             "crack_initiation_ratio": "crack_initiation_ratio", "bts_mpa": "bts_mpa"}
+             "crack_initiation_ratio": "crack_initiation_ratio", "bts_mpa": "bts_mpa",
+             "peak_lateral_strain": "peak_lateral_strain", "post_peak_modulus_gpa": "post_peak_modulus_gpa"}
 #: the row of S of each target key
 ROW = {TARGET_OF[f]: i for i, f in enumerate(FEATURES)}
 #: features that scale with the beam modulus (stresses and moduli); the rest do not move with it
-STRESSES = ("young", "ucs_mpa", "bts_mpa")
+STRESSES = ("young", "ucs_mpa", "bts_mpa", "post_peak_modulus_gpa")
 STEP = 0.1  # log step of the differences (forward: +h; central: +-h)
 SCHEMES = ("central", "forward")
 CURVE_SCHEME = "central"  # the default of mean_curve_derivative (measured better, see the module docstring)
@@ -62,11 +65,15 @@ def _values(summary: dict, young_key: str, per_seed: bool):
         if not sm:
             return None
         ucs = np.asarray(sm["ucs_mpa"], float)
+        nan = np.full_like(ucs, np.nan)
+        # the lateral strain at the peak is extension negative: its magnitude, so that its log is defined
         cols = [np.asarray(sm[young_key]), np.asarray(sm["poisson"]), ucs, np.asarray(sm["peak_strain"]),
-                np.asarray(sm["crack_initiation_mpa"]) / ucs, np.asarray(sm.get("bts_mpa", np.full_like(ucs, np.nan)))]
+                np.asarray(sm["crack_initiation_mpa"]) / ucs, np.asarray(sm.get("bts_mpa", nan)),
+                -np.asarray(sm.get("peak_lateral_strain", nan), float), np.asarray(sm.get("post_peak_modulus_gpa", nan), float)]
         return np.stack(cols, axis=1)
     return np.array([summary[young_key], summary["poisson"], summary["ucs_mpa"], summary["peak_strain"],
-                     summary["crack_initiation_mpa"] / summary["ucs_mpa"], summary.get("bts_mpa", math.nan)], float)
+                     summary["crack_initiation_mpa"] / summary["ucs_mpa"], summary.get("bts_mpa", math.nan),
+                     -summary.get("peak_lateral_strain", math.nan), summary.get("post_peak_modulus_gpa", math.nan)], float)
 
 
 def features(summary: dict, young_key: str = "young_gpa") -> dict:

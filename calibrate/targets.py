@@ -71,9 +71,11 @@ MAX_STRAIN = 0.2  # a larger strain (as a fraction) is taken as a unit mistake (
 MAX_STRESS_MPA = 1e4  # a larger stress is taken as a unit mistake (Pa)
 LATERAL_RATIO = 5.0  # lateral strain this many times the largest axial strain is taken as percent
 
-METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio")
+METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio", "peak_lateral_strain",
+           "post_peak_modulus_gpa")
 UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction", "bts_mpa": "MPa",
-         "crack_initiation_ratio": "-"}
+         "crack_initiation_ratio": "-", "peak_lateral_strain": "fraction, extension negative",
+         "post_peak_modulus_gpa": "GPa"}
 YOUNG_KINDS = ("tangent", "secant")
 
 # CSV column names
@@ -356,6 +358,13 @@ def _check_value(metric: str, v, where: str) -> float:
         hint = f"; did you give percent? write {v / 100:g}" if 10 <= v <= 100 else ""
         raise TargetError(f"{where}: {v:g} is outside (0, 1]: crack_initiation_ratio is the crack initiation stress "
                           f"over UCS (sigma_ci / UCS), a plain ratio such as 0.45{hint}")
+    if metric == "peak_lateral_strain":
+        if not v < 0:
+            raise TargetError(f"{where}: {v:g}: the lateral strain at the peak is extension negative (a bulging "
+                              f"specimen has negative lateral strain, as the lab CSV's lateral_strain column): negate it")
+        if -v > MAX_STRAIN:
+            raise TargetError(f"{where}: {v:g} looks like percent: divide by 100 (peak_lateral_strain is a fraction)")
+        return v
     if v <= 0:
         raise TargetError(f"{where}: must be positive, got {v:g}" +
                           ("; strains are compression positive" if metric == "peak_strain" else ""))
@@ -363,6 +372,9 @@ def _check_value(metric: str, v, where: str) -> float:
         raise TargetError(f"{where}: Poisson's ratio {v:g} is outside (0, 0.5); give nu as a plain ratio, e.g. 0.25")
     if metric == "young_gpa" and v > 1e3:
         raise TargetError(f"{where}: {v:g} GPa looks like MPa: divide by 1000 (young_gpa is in GPa)")
+    if metric == "post_peak_modulus_gpa" and v > 1e4:
+        raise TargetError(f"{where}: {v:g} GPa looks like MPa: divide by 1000 (post_peak_modulus_gpa is in GPa, the "
+                          f"magnitude of the post-peak slope)")
     if metric in ("ucs_mpa", "bts_mpa") and v > MAX_STRESS_MPA:
         raise TargetError(f"{where}: {v:g} MPa looks like Pa: divide by 1e6 ({metric} is in MPa)")
     if metric == "peak_strain" and v > MAX_STRAIN:
@@ -405,7 +417,10 @@ class SummaryTargets:
     bts_mpa: Brazilian tensile strength 2 P_max / (pi D t), MPa (``bpmjax brazilian``; the fit's tension stage,
     ``calibrate.tension``).  crack_initiation_ratio: sigma_ci / UCS, dimensionless in (0, 1] (the UCS scene's
     ``crack_initiation_mpa``, where the broken beams reach 2 % of their count at the peak, over its ``ucs_mpa``;
-    the fit judges it on the mean over the seeds of each seed's ratio).  It is the last field, so that positional
+    the fit judges it on the mean over the seeds of each seed's ratio).  peak_lateral_strain: the lateral strain
+    at the peak, a fraction, extension negative (the lab CSV's convention).  post_peak_modulus_gpa: the magnitude of
+    the post-peak secant slope from the peak to 70 % of it on the axial (platen) strain, GPa
+    (``bpmjax.scenes.metrics.ucs_metrics``).  These last three come after the older fields, so that positional
     arguments of older scripts keep their meaning.
     weight / tolerance: per metric (keys from ``METRICS``); filled with DEFAULT_WEIGHT / DEFAULT_TOLERANCE
     for each given metric.  tolerance is relative (0.03 = within 3 %).  spread: published +/- scatter of
@@ -424,6 +439,8 @@ class SummaryTargets:
     young_kind: str = "tangent"
     warnings: tuple[str, ...] = field(default=(), compare=False)
     crack_initiation_ratio: float | None = None
+    peak_lateral_strain: float | None = None
+    post_peak_modulus_gpa: float | None = None
 
     def __post_init__(self):
         where = self.source or "SummaryTargets"

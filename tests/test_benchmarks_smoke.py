@@ -41,6 +41,7 @@ SLOW = {
     "bench_contacts": "compiles contact steps for several pair counts (87 s tiny beside another test file)",
     "bench_poisson_reach": "builds and runs an elastic UCS set-up (the UCS path is covered by test_ucs)",
     "bench_heldout": "two calibrations (bpmjax-calibrate fit subprocesses, 2 seeds each)",
+    "bench_recovery": "a calibration with its Gauss-Newton checks (2 seeds, 2 steps: about 15 hard checks)",
     "bench_stages": "two processes, each compiling the walls step and tracing it with the profiler (60 s tiny, load ~2)",
     "bench_gpu": "runs bench_scaling's and bench_sweep's tiny runs (both slow) and a 15 s UCS run (187 s tiny, load ~4)",
 }

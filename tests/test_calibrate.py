@@ -117,7 +117,7 @@ def test_unreachable_poisson_is_reported_and_the_rest_still_fitted(medium, tmp_p
 def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0)
     # scale_runs=0: the gradient stage from the first iteration (the one that has iterations to resume)
-    kw = dict(check_every=10, fit=("strain_threshold", "angle_threshold"), scale_runs=0)
+    kw = dict(check_every=10, fit=("strain_threshold", "angle_threshold"), scale_runs=0, method="gradient")
     straight = fitter(medium, targets, config=SLOWER, iterations=2, **kw)
     s_summary, s_params, _ = straight.run(str(tmp_path / "a"), progress=False)
     first = fitter(medium, targets, config=SLOWER, iterations=1, **kw)
@@ -583,7 +583,7 @@ def test_a_crack_initiation_ratio_target_is_judged(specimen, tmp_path):
     assert summary["converged"], summary["status"]
     assert m["status"] == "within tolerance" and m["target"] == 0.4 and m["tolerance"] == 0.03
     assert m["achieved"] == pytest.approx(0.4, rel=1e-12) and abs(m["relative_error"]) < 1e-12
-    assert m["fitted_by"].startswith("no stage")
+    assert m["fitted_by"].startswith("the Gauss-Newton stage only")
     assert all(c["achieved"]["crack_initiation_ratio"] == pytest.approx(0.4, rel=1e-12) for c in summary["checks"])
 
     f2 = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, crack_initiation_ratio=0.5),
@@ -591,7 +591,7 @@ def test_a_crack_initiation_ratio_target_is_judged(specimen, tmp_path):
     summary2, params2, _ = f2.run(str(tmp_path / "missed"), progress=False)
     m2 = summary2["metrics"]["crack_initiation_ratio"]
     assert not summary2["converged"] and summary2["status"].startswith("failed: outside tolerance: crack_initiation_ratio")
-    assert "crack_initiation_ratio: judged, but no stage fits it" in summary2["status"]
+    assert "crack_initiation_ratio: only the Gauss-Newton stage fits it" in summary2["status"]  # (iterations=0: none ran)
     assert m2["status"] == "outside tolerance" and m2["relative_error"] == pytest.approx(0.4 / 0.5 - 1.0, rel=1e-12)
     for key in ("young_gpa", "ucs_mpa"):
         assert summary2["metrics"][key]["status"] == "within tolerance"
@@ -644,3 +644,67 @@ def test_a_crack_initiation_ratio_enters_the_laplace_covariance(specimen, tmp_pa
     cov = np.linalg.inv(J.T @ W @ J + np.eye(3))
     assert params["angle_threshold"]["sigma_relative"] == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
     assert params["youngs_modulus"]["sigma_relative"] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)
+
+
+class _PowerLaws(_StandIn):
+    """A stand-in whose figures are power laws of the three strength parameters (kε, kθ, km: the values over the
+    start's), with exponents like those measured on 242 spheres where both terms of the breakage measure act:
+    log-linear, so central differences are exact and Gauss-Newton lands on the answer."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        ke = values["strain_threshold"] / fitter.e_th0
+        kt = values["angle_threshold"] / t0
+        km = values["weibull_modulus"] / fitter.m0
+        young = self.summary["young_gpa"]
+        ucs = 100.0 * young / 40.0 * ke ** 0.45 * kt ** 0.5 * km ** 0.06
+        self.summary.update(ucs_mpa=ucs, peak_strain=3e-3 * ke ** 0.06 * kt ** 0.72 * km ** 0.11,
+                            crack_initiation_mpa=ucs * 0.6 * ke ** 0.54 * kt ** -0.42,
+                            peak_lateral_strain=-1.2e-3 * ke ** -0.02 * kt ** 0.87 * km ** 0.28)
+
+
+def test_gauss_newton_recovers_the_strength_parameters_of_power_laws(specimen, tmp_path):
+    """The Gauss-Newton stage (summary targets) on closed-form figures: from E_b x 1.3, the strain threshold x 2 and
+    the Weibull modulus x 1.5 it comes back to the truth (1 %), meets every target, and returns a checked point."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, peak_strain=3e-3, crack_initiation_ratio=0.6,
+                             peak_lateral_strain=-1.2e-3, tolerance={k: 0.005 for k in (
+                                 "young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "peak_lateral_strain")})
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_PowerLaws)
+    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+    f.options.iterations, f.options.feature_runs = 8, 30
+    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    truth = dict(f.values)
+    f.values = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
+                    weibull_modulus=1.5 * truth["weibull_modulus"])
+    assert f.stage3() == "gauss-newton"
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert summary["converged"], summary["status"]
+    for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus"):
+        assert params[k]["value"] == pytest.approx(truth[k], rel=0.01), k
+    assert any(c["source"].startswith("Gauss-Newton") for c in summary["checks"])
+    assert f.calls <= 4 + 2 + 6 + 4  # scaling (two passes), one Jacobian of three thresholds, a few steps
+
+
+@pytest.mark.slow  # ~6 min on 2 cores (about 30 eight-seed checks); benchmarks/bench_recovery.py measures the rest
+def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tmp_path):
+    """The hard model (242 spheres, 8 seeds, float32): targets from the model's own seed mean at known parameters (the
+    strain threshold x 0.3, where both terms of the breakage measure act), the fit started from the strain threshold
+    x 2 and the Weibull modulus x 1.5.  The scalings meet E and UCS but not the crack initiation ratio; the
+    Gauss-Newton stage then meets every target within 3 % (its own best check).  It does not assert the parameters:
+    measured, these UCS figures are met within 3 % far from the truth (bench_recovery: the strain threshold x 10).
+    With 4 seeds it missed the crack initiation ratio (3 %) after 46 checks: that figure's seed noise is larger."""
+    from calibrate.recovery import recover
+
+    probe = fitter(medium, SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=FIT)
+    truth = dict(probe.values, strain_threshold=0.3 * probe.values["strain_threshold"])
+    out = recover(medium, FIT, truth, {"strain_threshold": 2.0, "weibull_modulus": 1.5, "youngs_modulus": 1.3},
+                  seeds=8, truth_seeds=range(8), out_dir=str(tmp_path), log=lambda *a: None,
+                  tolerance={"peak_lateral_strain": 0.06})
+    assert out["converged"], out["status"]
+    for k, m in out["metrics"].items():
+        assert abs(m["relative_error"]) <= m["tolerance"], (k, m)
+    with open(tmp_path / "summary.json") as fh:
+        summary = json.load(fh)
+    scaled = [c for c in summary["checks"] if c["source"].startswith("scale run") and c["verified"]]
+    assert scaled and not any(c["within"] for c in scaled)  # the scalings alone did not get there
+    assert summary["best_check"].startswith("Gauss-Newton")

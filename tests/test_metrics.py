@@ -64,3 +64,23 @@ def test_crack_initiation_of_a_specimen_that_fails_at_its_first_crack():
     gradual = np.concatenate([np.zeros(20), np.linspace(1, 100, 11), np.full(10, 150.0)])
     assert ucs_metrics(eps, sig, None, gradual)["crack_initiation_stress"] == pytest.approx(sig[21])
     assert np.isnan(ucs_metrics(eps, sig, None, np.zeros(41))["crack_initiation_stress"])
+
+
+def test_lateral_strain_at_the_peak_and_the_post_peak_modulus_of_a_known_curve():
+    """Linear to the peak (E1), then a straight fall of slope -E1/4 on the platens' strain while the gauge unloads:
+    the lateral strain at the peak is -nu eps_peak, the post-peak modulus E1/4 (the secant from the peak to the first
+    point below 70 % of it lies on that straight line), on the platens' strain, not the gauge's."""
+    peak = 3e-3
+    rise = np.linspace(0.0, peak, 61)
+    fall = peak + np.linspace(0.0, 6e-3, 41)[1:]  # down to half the peak
+    platen = np.concatenate([rise, fall])
+    sig = np.concatenate([E1 * rise, E1 * peak - E1 / 4.0 * (fall - peak)])
+    gauge = np.concatenate([rise, peak - 0.1 * (fall - peak)])  # the gauge unloads after the peak
+    lat = -NU * gauge
+    m = ucs_metrics(platen, sig, lat, gauge_strain=gauge)
+    assert m["peak_lateral_strain"] == pytest.approx(-NU * peak, rel=1e-12)
+    assert m["post_peak_modulus"] == pytest.approx(E1 / 4.0, rel=1e-9)
+    # a run that stops before the stress falls below 70 % of its peak has none
+    short = slice(0, 61 + 10)  # to 75 % of the peak
+    assert np.isnan(ucs_metrics(platen[short], sig[short], lat[short])["post_peak_modulus"])
+    assert np.isnan(ucs_metrics(platen, sig)["peak_lateral_strain"])  # no lateral strain given

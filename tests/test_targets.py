@@ -603,3 +603,19 @@ def test_the_fit_command_takes_several_curves():
     args = build_parser().parse_args(["fit", "--curve", "a.csv", "--curve", "b.csv", "--out", "x"])
     assert args.curve == ["a.csv", "b.csv"]
     assert "jointly" in build_parser()._subparsers._group_actions[0].choices["fit"].format_help()
+
+
+def test_the_lateral_strain_at_the_peak_is_extension_negative():
+    """peak_lateral_strain keeps the lab CSV's sign (a bulging specimen's is negative): a positive value, or one that
+    looks like percent, is refused with what to change; the post-peak modulus is a positive GPa figure."""
+    from calibrate.targets import SummaryTargets, TargetError
+
+    t = SummaryTargets(ucs_mpa=200.0, peak_lateral_strain=-1.2e-3, post_peak_modulus_gpa=80.0)
+    assert t.relative_errors({"ucs_mpa": 200.0, "peak_lateral_strain": -1.32e-3, "post_peak_modulus_gpa": 60.0}) == \
+        pytest.approx({"ucs_mpa": 0.0, "peak_lateral_strain": 0.1, "post_peak_modulus_gpa": -0.25})
+    with pytest.raises(TargetError, match="extension negative.*negate it"):
+        SummaryTargets(ucs_mpa=200.0, peak_lateral_strain=1.2e-3)
+    with pytest.raises(TargetError, match="percent"):
+        SummaryTargets(ucs_mpa=200.0, peak_lateral_strain=-0.5)
+    with pytest.raises(TargetError, match="looks like MPa"):
+        SummaryTargets(ucs_mpa=200.0, post_peak_modulus_gpa=8e4)

@@ -42,7 +42,13 @@ BRANCH_FLOOR = 0.5
 #: metric of ``ucs_metrics`` (stress unit MPa) -> (name in summaries and targets, factor to that unit)
 LABELS = {"ucs": ("ucs_mpa", 1.0), "young_tangent": ("young_gpa", 1e-3), "young_secant": ("young_secant_gpa", 1e-3),
           "poisson": ("poisson", 1.0), "peak_strain": ("peak_strain", 1.0),
-          "crack_initiation_stress": ("crack_initiation_mpa", 1.0)}
+          "crack_initiation_stress": ("crack_initiation_mpa", 1.0), "peak_lateral_strain": ("peak_lateral_strain", 1.0),
+          "post_peak_modulus": ("post_peak_modulus_gpa", 1e-3)}
+# The post-peak modulus is the secant from the peak to the first point of the post-peak branch below this
+# fraction of it, on the platen's axial strain (a gauge over the central half unloads once the specimen
+# fails, so its strain does not run on past the peak).  0.7: inside the range every UCS run covers (the
+# scene stops at ``stop_fraction`` 0.6 of the peak by default), and past the first small drops of cracking.
+POST_PEAK_FRACTION = 0.7
 
 
 def labelled(m) -> dict:
@@ -83,7 +89,15 @@ def _window(strain, stress, peak_index, ucs):
 
 
 def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None, gauge_strain=None) -> dict:
-    """Dict with ucs, peak_strain, peak_index, young_tangent, young_secant, poisson, crack_initiation_stress.
+    """Dict with ucs, peak_strain, peak_index, young_tangent, young_secant, poisson, crack_initiation_stress,
+    peak_lateral_strain and post_peak_modulus.
+
+    peak_lateral_strain: the lateral strain at the peak (extension negative, as the lab CSV's column; NaN
+    without ``lateral_strain``).  post_peak_modulus: the magnitude of the post-peak secant slope, from the peak
+    to the first later point below POST_PEAK_FRACTION of it, on ``axial_strain`` (the platens' strain, which
+    keeps growing past the peak; stress unit per unit strain, positive; NaN where the curve does not fall that
+    far).  The second sees the brittleness of failure (the Weibull modulus and the threshold ratio), the
+    first the dilatancy at failure (cracking in tension).
 
     Moduli carry the stress unit of the input (MPa in -> MPa out); NaN where undefined.  All of
     them are taken on the first loading branch (:func:`first_branch_end`).  ``gauge_strain``: the
@@ -105,9 +119,16 @@ def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None, ga
         "young_secant": float("nan"),
         "poisson": float("nan"),
         "crack_initiation_stress": float("nan"),
+        "peak_lateral_strain": float("nan"),
+        "post_peak_modulus": float("nan"),
     }
     if not ucs > 0:
         return out
+    platen = np.asarray(axial_strain, float)
+    below = np.nonzero(sig[k:] < POST_PEAK_FRACTION * ucs)[0]
+    if len(below) and platen[k + below[0]] > platen[k]:
+        j = k + int(below[0])
+        out["post_peak_modulus"] = float((ucs - sig[j]) / (platen[j] - platen[k]))
     w = _window(eps, sig, k, ucs)
     out["young_tangent"] = _slope(eps[w], sig[w])
     pre = sig[: k + 1]
@@ -122,6 +143,7 @@ def ucs_metrics(axial_strain, axial_stress, lateral_strain=None, broken=None, ga
     if lateral_strain is not None:
         lat = np.asarray(lateral_strain, float)
         out["poisson"] = -_slope(eps[w], lat[w])
+        out["peak_lateral_strain"] = float(lat[k])
     if broken is not None:
         b = np.asarray(broken, float)
         if b[k] > 0:

@@ -1,0 +1,85 @@
+"""Parameter recovery by the Gauss-Newton stage (issue #14 item 4): synthetic targets from the model's own seed mean
+at known parameters, fitted from a start off by x2 in the threshold ratio and x1.5 in the Weibull modulus.
+
+    python benchmarks/bench_recovery.py                  # 242 spheres (the tests' 10 mm x 20 mm), 8 seeds, ~10 min
+    python benchmarks/bench_recovery.py --truth-seeds 100 --truth-k 16   # targets from 16 other seeds (the issue's)
+    python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
+
+The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
+act: at the default ratio the strain term is negligible in compression and no UCS figure sees the strain threshold).
+Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
+with ``--tolerance`` (the lateral strain twice it).  By default the truth's seeds are the fit's own (0..K-1): the
+fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
+and whether the stage finds them, apart from seed noise.  Printed and written as ``recovery.json`` into ``--out``
+(default benchmarks/results) with the machine's load.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+sys.path.insert(0, ROOT)
+from _machine import machine_info, save_results  # noqa: E402
+
+START = {"strain_threshold": 2.0, "weibull_modulus": 1.5, "youngs_modulus": 1.3}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=8, help="the fit's disorder seeds K (default 8)")
+    p.add_argument("--truth-seeds", type=int, default=0, help="first seed of the truth's ensemble (default 0: the fit's)")
+    p.add_argument("--truth-k", type=int, default=None, help="seeds of the truth's ensemble (default: --seeds)")
+    p.add_argument("--tolerance", type=float, default=0.01, help="relative tolerance of the targets (default 0.01)")
+    p.add_argument("--feature-runs", type=int, default=24, help="Gauss-Newton checks at most (default 24)")
+    p.add_argument("--speed", type=float, default=0.4, help="platen speed at the config's modulus, m/s (default 0.4)")
+    p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
+    p.add_argument("--out", default=os.path.join(HERE, "results"))
+    a = p.parse_args(argv)
+
+    from bpmjax.packing.specimen import pack
+    from bpmjax.scenes.ucs import load_config, replace_config
+    from calibrate.defaults import DEFAULT_CONFIG
+    from calibrate.fit import Fitter, FitOptions
+    from calibrate.recovery import recover
+    from calibrate.targets import SummaryTargets
+
+    seeds = 2 if a.tiny else a.seeds
+    k_truth = seeds if a.truth_k is None else a.truth_k
+    sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
+    cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed}})
+    probe = Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=cfg, specimen=sp, options=FitOptions(),
+                   log=lambda *x: None)
+    truth = dict(probe.values)
+    truth["strain_threshold"] *= 0.3
+    tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
+    tol["peak_lateral_strain"] = 2 * a.tolerance
+    machine = machine_info()
+    with tempfile.TemporaryDirectory() as work:
+        out = recover(sp, cfg, truth, START, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
+                      tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
+                      iterations=2 if a.tiny else 12, uncertainty=not a.tiny)
+    out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
+    for k, e in out["parameter_error"].items():
+        ident = out.get("identifiable", {}).get(k)
+        print(f"{k:<18} truth {out['truth'][k]:.4g}  start {out['start'][k]:.4g}  fitted {out['fitted'][k]:.4g}  "
+              f"error {e * 100:+.1f} %" + ("" if ident is None else ("  (identifiable)" if ident else
+                                                                       "  (reported not identifiable)")))
+    print(f"threshold ratio error {out['threshold_ratio_error'] * 100:+.1f} %")
+    for k, m in out["metrics"].items():
+        print(f"{k:<24} target {m['target']:.4g}  achieved {m['achieved']:.4g}  error {m['relative_error'] * 100:+.2f} %")
+    print(f"{out['status']}; {out['checks']} checks, {out['member_runs']} member runs, {out['wall_seconds']:.0f} s "
+          f"(load {machine['load_avg_1min']:.2f} before)")
+    name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else
+                                           f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
+    save_results(name, out, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

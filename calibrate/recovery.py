@@ -1,0 +1,84 @@
+"""Parameter recovery: fit synthetic targets made by the model itself at known parameters (issue #14 item 4).
+
+The targets are the seed-mean figures of the hard UCS test at ``truth`` over ``truth_seeds`` disorder seeds
+(by default 16 seeds that the fit does not use: the fit's model is the mean over its own K seeds, so the
+truth and the fit's model differ by seed noise, as a lab's specimens differ from any simulation's); the fit
+starts from ``start`` and must come back.  What is judged: each parameter's relative error, each target's
+(from the fit's own best check), and the cost in hard checks (K-seed ensembles) and in member runs.
+
+Used by ``tests/test_calibrate.py`` (a small specimen) and ``benchmarks/bench_recovery.py`` (the default one).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from .fit import Fitter, FitOptions
+from .targets import SummaryTargets, crack_initiation_ratio_of
+
+#: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
+#: terms of the breakage measure act) and the lateral strain at the peak (the one that sees the Weibull modulus,
+#: weakly).  The post-peak modulus is left out: the mean over seeds of each seed's post-peak secant is heavy-tailed
+#: (a seed that drops within one curve point has a huge one), measured to move by 2.6 -> 10 tolerances (15 %) under a
+#: float32 re-run at a similar point, so it misleads the steps.
+KEYS = ("young_gpa", "ucs_mpa", "peak_strain", "peak_lateral_strain", "crack_initiation_ratio")
+FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+
+
+def synthetic_targets(fitter: Fitter, truth: dict, seeds, keys=KEYS, tolerance: dict | None = None) -> tuple:
+    """(SummaryTargets, the ensemble's summary): the seed means over ``seeds`` of the hard UCS test at ``truth``
+    (``fitter``'s config and specimen, its platen speed), as targets with ``tolerance`` (relative, per key; 3 %
+    where not given)."""
+    from .ensemble import SeedEnsemble
+
+    res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run()
+    s = res.summary
+    values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
+    bad = [k for k, v in values.items() if not math.isfinite(v)]
+    if bad:
+        raise ValueError(f"the truth's ensemble gives no {', '.join(bad)} (a member that never fell to 70 % of its "
+                         f"peak has no post-peak modulus): choose other parameters or a longer strain limit")
+    tol = {k: (tolerance or {}).get(k, 0.03) for k in keys}
+    return SummaryTargets(**values, tolerance=tol, source="synthetic: the model's seed mean at known parameters"), s
+
+
+def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 8, truth_seeds=range(100, 116),
+            tolerance: dict | None = None, feature_runs: int = 24, iterations: int = 12, out_dir: str, log=print,
+            threads=None, uncertainty: bool = False) -> dict:
+    """Fit the synthetic targets of ``truth`` from ``truth`` x ``start_factors`` ({name: factor}) and report:
+    {"truth", "start", "fitted", "parameter_error" {name: relative}, "metrics" (the fit's summary entries),
+    "status", "converged", "checks", "member_runs", "forward_equivalents", "wall_seconds", "targets", and with
+    ``uncertainty`` "identifiable" / "sigma_relative" {name: ...} from the fit's Laplace covariance}."""
+    options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
+                         iterations=iterations, method="gauss-newton")
+    probe = Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=config, specimen=specimen, options=options, log=lambda *a: None)
+    t0 = time.perf_counter()
+    targets, truth_summary = synthetic_targets(probe, truth, truth_seeds, tolerance=tolerance)
+    truth_wall = time.perf_counter() - t0
+    f = Fitter(targets, config=config, specimen=specimen, options=options, log=log)
+    start = dict(truth)
+    for k, factor in start_factors.items():
+        start[k] = truth[k] * factor
+    f.values = start
+    t0 = time.perf_counter()
+    summary, params, final = f.run(out_dir, progress=False, overwrite=True)
+    wall = time.perf_counter() - t0
+    fitted = {k: float(params[k]["value"]) for k in FITTED}
+    extra = {}
+    if uncertainty:
+        extra = {"identifiable": {k: params[k].get("identifiable") for k in FITTED},
+                 "sigma_relative": {k: params[k].get("sigma_relative") for k in FITTED},
+                 "sensitivity": summary.get("sensitivity")}
+    return {**extra, "truth": dict(truth), "start": start, "fitted": fitted,
+            "parameter_error": {k: fitted[k] / truth[k] - 1.0 for k in FITTED},
+            "threshold_ratio_error": (fitted["angle_threshold"] / fitted["strain_threshold"])
+                                     / (truth["angle_threshold"] / truth["strain_threshold"]) - 1.0,
+            "metrics": {k: summary["metrics"][k] for k in KEYS},
+            "targets": targets.values(), "tolerance": dict(targets.tolerance),
+            "truth_seeds": list(truth_seeds), "seeds": seeds, "status": summary["status"],
+            "converged": bool(summary["converged"]), "checks": len(summary["checks"]),
+            "member_runs": int(summary["simulations"]) * seeds,
+            "forward_equivalents": float(summary["forward_equivalents"]), "wall_seconds": wall,
+            "truth_wall_seconds": truth_wall, "truth_spread": {k: truth_summary["seed_spread"].get(k) for k in KEYS if k in truth_summary["seed_spread"]}}
