@@ -1487,6 +1487,13 @@ class Fitter:
                 # +- 1 sd of the value (the log's sd, as a relative error and in the unit), or why none
                 params[n]["sigma_relative"] = sd if uncertainty["identifiable"][n] else None
                 params[n]["sigma"] = sd * params[n]["value"] if uncertainty["identifiable"][n] else None
+                if uncertainty["identifiable"][n] and n == "strain_threshold":
+                    # local: measured on 242 spheres (bench_recovery), E, UCS, peak strain, sigma_ci/UCS and the
+                    # lateral strain at the peak were met within 3 % with the strain threshold 10x the truth's
+                    params[n]["sigma_note"] = ("local (Laplace at the returned point): it cannot see another set of "
+                                               "parameters that meets the targets as well; UCS figures alone were met "
+                                               "within 3 % with this threshold 10x off (docs/calibration.md, "
+                                               "Recovery); a BTS target, where the strain term acts, tells them apart")
                 if not uncertainty["identifiable"][n]:
                     params[n]["fitted"] = (f"not identifiable: the targets {', '.join(uncertainty['targets'])} do not "
                                            f"determine it (see summary.json sensitivity.unidentified)")
