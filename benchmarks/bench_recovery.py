@@ -16,7 +16,6 @@ and whether the stage finds them, apart from seed noise.  Printed and written as
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile

@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "means of the curves' E, nu, UCS and peak strain, their standard deviation the lab scatter "
                         "in the parameters' uncertainty, and the curve term the mean curve")
     f.add_argument("--targets", help="summary targets: a TOML file ([targets] young_gpa / poisson / ucs_mpa / peak_strain / "
-                   "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa) or KEY=VALUE pairs, e.g. 'young_gpa=69, ucs_mpa=200, "
+                   "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa) or KEY=VALUE pairs, "
+                   "e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
                    "judged, not fitted by any stage)")
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")

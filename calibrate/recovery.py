@@ -13,8 +13,7 @@ from __future__ import annotations
 import math
 import time
 
-import numpy as np
-
+from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
 from .targets import SummaryTargets, crack_initiation_ratio_of
 
@@ -31,8 +30,6 @@ def synthetic_targets(fitter: Fitter, truth: dict, seeds, keys=KEYS, tolerance: 
     """(SummaryTargets, the ensemble's summary): the seed means over ``seeds`` of the hard UCS test at ``truth``
     (``fitter``'s config and specimen, its platen speed), as targets with ``tolerance`` (relative, per key; 3 %
     where not given)."""
-    from .ensemble import SeedEnsemble
-
     res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run()
     s = res.summary
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
@@ -81,4 +78,5 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
             "converged": bool(summary["converged"]), "checks": len(summary["checks"]),
             "member_runs": int(summary["simulations"]) * seeds,
             "forward_equivalents": float(summary["forward_equivalents"]), "wall_seconds": wall,
-            "truth_wall_seconds": truth_wall, "truth_spread": {k: truth_summary["seed_spread"].get(k) for k in KEYS if k in truth_summary["seed_spread"]}}
+            "truth_wall_seconds": truth_wall,
+            "truth_spread": {k: truth_summary["seed_spread"].get(k) for k in KEYS if k in truth_summary["seed_spread"]}}
