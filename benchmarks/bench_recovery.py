@@ -44,18 +44,13 @@ def main(argv=None):
     from bpmjax.packing.specimen import pack
     from bpmjax.scenes.ucs import load_config, replace_config
     from calibrate.defaults import DEFAULT_CONFIG
-    from calibrate.fit import Fitter, FitOptions
-    from calibrate.recovery import recover
-    from calibrate.targets import SummaryTargets
+    from calibrate.recovery import config_values, recover
 
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
     sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
     cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed}})
-    probe = Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=cfg, specimen=sp, options=FitOptions(),
-                   log=lambda *x: None)
-    truth = dict(probe.values)
-    truth["strain_threshold"] *= 0.3
+    truth = config_values(sp, cfg, strain_threshold=0.3)
     tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
     tol["peak_lateral_strain"] = 2 * a.tolerance
     machine = machine_info()

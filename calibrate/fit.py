@@ -157,6 +157,12 @@ PLATEN_PER_GAUGE = 3.0
 DERIVED_PEAK_WEIGHT = 0.3  # a peak strain not given is estimated (1.2 UCS/E) and only nudges the fit
 
 
+def _residual_scale(targets, key) -> float:
+    """The log misfit of target ``key`` that counts as one unit in the Gauss-Newton stage: its tolerance over the
+    square root of its weight."""
+    return _tolerance(targets, key) / math.sqrt(_weight(targets, key))
+
+
 def _weighted_slope(x, y, w):
     sw = jnp.sum(w)
     mx, my = jnp.sum(w * x) / sw, jnp.sum(w * y) / sw
@@ -610,10 +616,6 @@ class Fitter:
         for k in SIMILAR_STRESSES:
             if k in summary:
                 predicted[k] = summary[k] * fix
-        for k in ("seed_metrics", "seed_spread"):  # the seeds' stresses scale alike
-            if isinstance(summary.get(k), dict):
-                predicted[k] = {m: (np.asarray(v, float) * fix).tolist() if m in SIMILAR_STRESSES else v
-                                for m, v in summary[k].items()}
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
         return state, fix, state.checks[-1]
 
@@ -875,8 +877,7 @@ class Fitter:
         out = []
         for k in keys:
             ratio = self.achieved(summary, k) / getattr(self.targets, k)
-            out.append(math.sqrt(_weight(self.targets, k)) * math.log(ratio) / _tolerance(self.targets, k)
-                       if ratio > 0 else math.nan)
+            out.append(math.log(ratio) / _residual_scale(self.targets, k) if ratio > 0 else math.nan)
         return np.array(out)
 
     def fit_features(self, state: FitState) -> FitState:
@@ -901,7 +902,7 @@ class Fitter:
         if state.converged or not thresholds or not keys or self.options.iterations < 1:
             return state
         similar = np.array([1.0 if k in SIMILAR_STRESSES else 0.0 for k in keys])  # d log figure / d log E_b
-        tol = np.array([_tolerance(self.targets, k) / math.sqrt(_weight(self.targets, k)) for k in keys])
+        tol = np.array([_residual_scale(self.targets, k) for k in keys])
         budget, used, h = max(0, int(self.options.feature_runs)), 0, sens.STEP
 
         def check(values, label, quasi_static):
@@ -1487,13 +1488,14 @@ class Fitter:
                 # +- 1 sd of the value (the log's sd, as a relative error and in the unit), or why none
                 params[n]["sigma_relative"] = sd if uncertainty["identifiable"][n] else None
                 params[n]["sigma"] = sd * params[n]["value"] if uncertainty["identifiable"][n] else None
-                if uncertainty["identifiable"][n] and n == "strain_threshold":
-                    # local: measured on 242 spheres (bench_recovery), E, UCS, peak strain, sigma_ci/UCS and the
-                    # lateral strain at the peak were met within 3 % with the strain threshold 10x the truth's
+                if uncertainty["identifiable"][n]:
+                    # every sigma is local; measured on 242 spheres (bench_recovery): E, UCS, peak strain,
+                    # sigma_ci/UCS and the lateral strain at the peak were met within 3 % with the strain threshold
+                    # 10x the truth's, while the Laplace sd at the returned point was 26 %
                     params[n]["sigma_note"] = ("local (Laplace at the returned point): it cannot see another set of "
                                                "parameters that meets the targets as well; UCS figures alone were met "
-                                               "within 3 % with this threshold 10x off (docs/calibration.md, "
-                                               "Recovery); a BTS target, where the strain term acts, tells them apart")
+                                               "within 3 % with the strain threshold 10x off (docs/calibration.md, "
+                                               "Recovery)")
                 if not uncertainty["identifiable"][n]:
                     params[n]["fitted"] = (f"not identifiable: the targets {', '.join(uncertainty['targets'])} do not "
                                            f"determine it (see summary.json sensitivity.unidentified)")

@@ -26,6 +26,21 @@ KEYS = ("young_gpa", "ucs_mpa", "peak_strain", "peak_lateral_strain", "crack_ini
 FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
 
 
+def _probe(specimen, config, options=None) -> Fitter:
+    """A fitter of ``config`` on ``specimen`` for its set-ups and its starting values (its targets unused)."""
+    return Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=config, specimen=specimen,
+                  options=options or FitOptions(), log=lambda *a: None)
+
+
+def config_values(specimen, config, **factors) -> dict:
+    """The physical parameters a fit of ``config`` on ``specimen`` starts from (``Fitter.values``), each one named in
+    ``factors`` multiplied by its factor (``strain_threshold=0.3``: a truth where both breakage terms act)."""
+    values = dict(_probe(specimen, config).values)
+    for k, f in factors.items():
+        values[k] = values[k] * f
+    return values
+
+
 def synthetic_targets(fitter: Fitter, truth: dict, seeds, keys=KEYS, tolerance: dict | None = None) -> tuple:
     """(SummaryTargets, the ensemble's summary): the seed means over ``seeds`` of the hard UCS test at ``truth``
     (``fitter``'s config and specimen, its platen speed), as targets with ``tolerance`` (relative, per key; 3 %
@@ -50,7 +65,7 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     ``uncertainty`` "identifiable" / "sigma_relative" {name: ...} from the fit's Laplace covariance}."""
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
                          iterations=iterations, method="gauss-newton")
-    probe = Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=config, specimen=specimen, options=options, log=lambda *a: None)
+    probe = _probe(specimen, config, options)
     t0 = time.perf_counter()
     targets, truth_summary = synthetic_targets(probe, truth, truth_seeds, tolerance=tolerance)
     truth_wall = time.perf_counter() - t0

@@ -693,10 +693,9 @@ def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tm
     Gauss-Newton stage then meets every target within 3 % (its own best check).  It does not assert the parameters:
     measured, these UCS figures are met within 3 % far from the truth (bench_recovery: the strain threshold x 10).
     With 4 seeds it missed the crack initiation ratio (3 %) after 46 checks: that figure's seed noise is larger."""
-    from calibrate.recovery import recover
+    from calibrate.recovery import config_values, recover
 
-    probe = fitter(medium, SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=FIT)
-    truth = dict(probe.values, strain_threshold=0.3 * probe.values["strain_threshold"])
+    truth = config_values(medium, FIT, strain_threshold=0.3)
     out = recover(medium, FIT, truth, {"strain_threshold": 2.0, "weibull_modulus": 1.5, "youngs_modulus": 1.3},
                   seeds=8, truth_seeds=range(8), out_dir=str(tmp_path), log=lambda *a: None,
                   tolerance={"peak_lateral_strain": 0.06})
