@@ -9,6 +9,7 @@ bug: the traceback, one line asking for a report, exit code 70.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 
@@ -73,7 +74,7 @@ def _cmd_fit(args) -> int:
            if k in args.fit.split(",")]
     opts = FitOptions(fit=fit, iterations=args.iterations, seeds=args.seeds, threads=args.threads,
                       tension_runs=args.tension_runs, uncertainty=not args.no_uncertainty, method=args.method,
-                      feature_runs=args.feature_runs)
+                      feature_runs=args.feature_runs, curve_tolerance=args.curve_tolerance)
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
           + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
@@ -168,6 +169,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction between 0 and 1 (0.05 is 5 %), got {text!r}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="bpmjax-calibrate", description="Calibrate bpmjax beam parameters to lab UCS data by gradients.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -207,7 +218,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa) or KEY=VALUE pairs, "
                    "e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
-                   "judged, not fitted by any stage)")
+                   "fitted by the Gauss-Newton stage only)")
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
@@ -219,8 +230,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--method", choices=("auto", "gauss-newton", "gradient"), default="auto",
                    help="what fits the targets the scalings leave (peak strain, lateral strain at the peak, post-peak "
                    "modulus, ...): gauss-newton (damped, on the seed mean, central-difference Jacobian with the same "
-                   "seeds), gradient (Adam through the run), or auto (default): gauss-newton for summary targets, "
-                   "gradient for a lab curve")
+                   "seeds; a lab curve's points among its residuals), gradient (Adam through the run; its derivative is wrong "
+                   "past crack initiation), or auto (default): gauss-newton")
+    f.add_argument("--curve-tolerance", type=_fraction, default=0.05,
+                   help="a lab curve is met when the RMS difference of the mean simulated stress from the lab's, at 0.2, "
+                   "0.3, ..., 1.0 x the lab's peak strain (its rising branch), is at most this fraction of the lab's "
+                   "peak stress (default 0.05); judged beside the curve's E, nu, UCS and peak strain")
     f.add_argument("--feature-runs", type=_positive_int, default=24,
                    help="hard checks (each a --seeds ensemble) at most for the Gauss-Newton stage (default 24)")
     f.add_argument("--seeds", type=_positive_int, default=8,

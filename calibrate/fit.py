@@ -20,8 +20,10 @@ The fit runs in three stages, each using what the physics gives for free:
    the Weibull modulus on every judged target but Poisson's ratio (peak strain, the crack initiation ratio, the
    lateral strain at the peak, ...), in units of their tolerances, with the derivative chosen by measurement:
    central differences of the K-seed mean with common seeds (E_b's column by similarity, no run), then Broyden
-   updates; every run a hard check.
-3'. **Shape by gradients** (a lab curve, or ``method="gradient"``).
+   updates; every run a hard check.  A lab curve's points join the residuals (the mean stress at CURVE_FRACTIONS of
+   the lab's peak strain, ``Fitter.curve_residuals``), and the curve is judged by its RMS misfit
+   (``FitOptions.curve_tolerance``).
+3'. **Shape by gradients** (only with ``method="gradient"``).
    Adam (optax, clipped) on the unconstrained thresholds (and optionally the Weibull
    modulus) through the UCS run, E_b kept at the best closed-form factor inside the loss
    (E target: E_b * E_t/E_sim; curve: the least-squares stress factor) and corrected by
@@ -102,6 +104,11 @@ QS_RETRIES = 3
 MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
 # the least |d log BTS / d log strain_threshold| the tension stage steps on (below it BTS is set by something else)
 MIN_TENSION_SLOPE = 0.1
+#: where a lab curve is compared with the simulated mean curve: these fractions of the lab's peak strain, on its rising
+#: branch.  The post-peak is left out: on the gauge (the default strain measure) the simulated strain unloads after the
+#: peak when the fracture localises outside the central half, so there stress is not a function of strain; the
+#: post-peak is judged by post_peak_modulus_gpa (platen strain) where a target gives it
+CURVE_FRACTIONS = tuple(np.round(np.linspace(0.2, 1.0, 9), 3))
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
                "bts_mpa": "BTS", "crack_initiation_ratio": "crack initiation / UCS",
@@ -137,10 +144,14 @@ class FitOptions:
     # one hard check per fitted threshold / Weibull parameter)
     uncertainty: bool = True
     tension_runs: int = 4  # Brazilian checks at most for the strain threshold (a BTS target; calibrate.tension)
-    # what fits the targets the scalings leave (stage 3): "gauss-newton" on the seed mean (summary targets), "gradient"
-    # (Adam through the run), or "auto": Gauss-Newton for summary targets, the gradient stage for a lab curve
+    # what fits the targets the scalings leave (stage 3): "gauss-newton" on the seed mean (summary targets and a lab
+    # curve's points), "gradient" (Adam through the run: its derivative is wrong past crack initiation), or "auto"
+    # (Gauss-Newton)
     method: str = "auto"
     feature_runs: int = 24  # hard checks (K-seed ensembles) at most for the Gauss-Newton stage
+    # a lab curve is met when the RMS misfit of the mean simulated stress at CURVE_FRACTIONS of the lab's peak strain
+    # (its rising branch) is at most this fraction of the lab's peak stress (> 0)
+    curve_tolerance: float = 0.05
 
 
 def _weight(targets, key) -> float:
@@ -385,9 +396,14 @@ class Fitter:
         self.peak_target = t.peak_strain
         if self.peak_target is None and t.ucs_mpa and t.young_gpa:
             self.peak_target = t.ucs_mpa / (t.young_gpa * 1e3) * 1.2  # a damaged curve peaks later than UCS/E
+        self._lab = None  # (strains, lab stresses MPa, lab peak stress MPa) where a lab curve is compared
         if curve is not None:
             m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
             self.peak_target = m["peak_strain"]
+            k = curve.peak_index
+            grid = float(curve.axial_strain[k]) * np.asarray(CURVE_FRACTIONS)
+            self._lab = (grid, np.interp(grid, curve.axial_strain[:k + 1], curve.axial_stress_mpa[:k + 1]),
+                         float(curve.axial_stress_mpa[k]))
         if self.peak_target is None:
             raise TargetError("the targets need a peak strain, or both E and UCS, or a curve")
         self.soft_young, self.young_key = YOUNG_KEYS[t.young_kind]  # the E compared with the target
@@ -455,7 +471,47 @@ class Fitter:
                                "curve": None if curve is None else {k: np.asarray(v).tolist() for k, v in curve.items()}})
         if self.tension_on:  # the Brazilian check at the same point joins the UCS one (its own record)
             res.summary = self._merged(res.summary, self.tension_run(values))
+        if self._lab is not None and getattr(res, "curve", None) is not None:
+            res.summary = {**res.summary, **self.curve_figures(self.curve_stress(res.curve))}
         return res
+
+    # ------------------------------------------------------------ a lab curve
+    @property
+    def curve_judged(self) -> bool:
+        """Whether a lab curve is judged (score, status, exit code) and fitted (the Gauss-Newton stage): one is given."""
+        if self._lab is not None and not self.options.curve_tolerance > 0:
+            raise ValueError(f"FitOptions.curve_tolerance must be > 0; got {self.options.curve_tolerance!r}")
+        return self._lab is not None
+
+    def curve_stress(self, curve: dict) -> np.ndarray:
+        """A simulated curve's stress (MPa) at the lab grid's strains (CURVE_FRACTIONS of the lab's peak strain), on the
+        metrics' strain measure and its rising part (the points that each reach a new largest strain: the gauge
+        unloads after the peak).  A grid strain the run never reached takes the stress at the largest strain it
+        reached (continuous as that strain crosses a grid point)."""
+        eps = np.asarray(metric_strain(self.base_config, curve), np.float64)
+        sig = np.asarray(curve["axial_stress_MPa"], np.float64)
+        rising = np.concatenate([[True], eps[1:] > np.maximum.accumulate(eps)[:-1]])
+        return np.interp(self._lab[0], eps[rising], sig[rising])
+
+    def curve_figures(self, stress) -> dict:
+        """A check's curve figures: ``curve_stress_mpa`` (the mean curve at the lab grid's strains) and
+        ``curve_rms_fraction`` (the RMS of its difference from the lab's stresses there over the lab's peak stress)."""
+        _, lab, peak = self._lab
+        stress = np.asarray(stress, np.float64)
+        return {"curve_stress_mpa": [float(v) for v in stress],
+                "curve_rms_fraction": float(np.sqrt(np.mean((stress - lab) ** 2)) / peak)}
+
+    def curve_residuals(self, summary: dict) -> tuple:
+        """The Gauss-Newton rows of a lab curve at a check: (residuals, their derivative by log E_b), each point's stress
+        difference over (lab peak x curve tolerance x sqrt(points)), so that their sum of squares is (RMS misfit /
+        (peak x tolerance))^2, the curve counting as one target; empty without a judged curve.  E_b's column is exact
+        (similarity: every stress x the factor)."""
+        if not self.curve_judged:
+            return np.zeros(0), np.zeros(0)
+        _, lab, peak = self._lab
+        stress = np.asarray(summary.get("curve_stress_mpa", np.full(len(lab), np.nan)), np.float64)
+        unit = peak * self.options.curve_tolerance * math.sqrt(len(lab))
+        return (stress - lab) / unit, stress / unit
 
     def tension_run(self, values: dict) -> dict:
         """The Brazilian check at ``values`` (``calibrate.tension.TensionCheck``: the mean BTS over the fit's seeds, at
@@ -584,6 +640,12 @@ class Fitter:
                 unmeasured = True
                 continue
             worst = max(worst, err if math.isfinite(err) else math.inf)
+        if self.curve_judged:
+            if "curve_rms_fraction" not in summary:  # a check without its curve: ranked after every measured one
+                unmeasured = True
+            else:
+                err = summary["curve_rms_fraction"] / self.options.curve_tolerance
+                worst = max(worst, err if math.isfinite(err) else math.inf)
         if not summary.get("quasi_static", True):
             worst = max(worst, 1.0 + summary["quasi_static_error"])
         if not summary.get("tension_quasi_static", True):
@@ -599,6 +661,8 @@ class Fitter:
                  "quasi_static": bool(summary["quasi_static"]), "quasi_static_error": float(summary["quasi_static_error"]),
                  "speed_factor": state.speed_factor, "verified": verified,
                  "achieved": {k: self.achieved(summary, k) for k in METRICS}}
+        if "curve_rms_fraction" in summary:
+            check["achieved"]["curve_rms_fraction"] = summary["curve_rms_fraction"]
         checks = [*state.checks, check]
         return state._replace(checks=checks, converged=best_check(checks)["within"])
 
@@ -616,6 +680,8 @@ class Fitter:
         for k in SIMILAR_STRESSES:
             if k in summary:
                 predicted[k] = summary[k] * fix
+        if "curve_stress_mpa" in summary and self._lab is not None:
+            predicted.update(self.curve_figures(np.asarray(summary["curve_stress_mpa"]) * fix))
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
         return state, fix, state.checks[-1]
 
@@ -867,9 +933,7 @@ class Fitter:
         m = self.options.method
         if m not in ("auto", "gauss-newton", "gradient"):
             raise ValueError(f"FitOptions.method must be 'auto', 'gauss-newton' or 'gradient'; got {m!r}")
-        if m == "auto":
-            return "gradient" if self.curve is not None else "gauss-newton"
-        return m
+        return "gauss-newton" if m == "auto" else m
 
     def residuals(self, summary: dict, keys) -> np.ndarray:
         """sqrt(weight) log(achieved / target) / tolerance of the targets ``keys`` in a check's summary (NaN where a
@@ -899,24 +963,31 @@ class Fitter:
                       if n != "weibull_modulus" or self.ucs_setup(state.values).model.spec.disorder]
         young_t = self.scale_targets()[0] if "youngs_modulus" in self.options.fit else None
         names = (["youngs_modulus"] if young_t is not None else []) + thresholds
-        if state.converged or not thresholds or not keys or self.options.iterations < 1:
+        rows = keys + [f"curve at {f:g} of the lab's peak strain" for f in (CURVE_FRACTIONS if self.curve_judged else ())]
+        if state.converged or not thresholds or not rows or self.options.iterations < 1:
             return state
         similar = np.array([1.0 if k in SIMILAR_STRESSES else 0.0 for k in keys])  # d log figure / d log E_b
         tol = np.array([_residual_scale(self.targets, k) for k in keys])
         budget, used, h = max(0, int(self.options.feature_runs)), 0, sens.STEP
+
+        def residuals(summary):
+            """(residuals, their derivative by log E_b): the summary targets', then the lab curve's points."""
+            curve, curve_e = self.curve_residuals(summary)
+            return np.concatenate([self.residuals(summary, keys), curve]), np.concatenate([similar / tol, curve_e])
 
         def check(values, label, quasi_static):
             nonlocal state, used
             state, res = self._hard(state, values, label, quasi_static=quasi_static)
             used += 1
             state, _, _ = self._by_similarity(state, res.summary, label, young_t)
-            return self.residuals(res.summary, keys)
+            return residuals(res.summary)
 
         def cost(r):
             return float(r @ r) if np.all(np.isfinite(r)) else math.inf
 
         def say(label, r):
             self.log(f"{label}: residuals in tolerances " + ", ".join(f"{k} {x:+.2f}" for k, x in zip(keys, r))
+                     + (f", curve RMS {math.sqrt(float(r[len(keys):] @ r[len(keys):])):.2f}" if len(r) > len(keys) else "")
                      + f" (cost {cost(r):.3g})")
 
         best = best_check(state.checks)
@@ -925,27 +996,27 @@ class Fitter:
             state = state._replace(speed_factor=best["speed_factor"])
         known = self._results.get(best["source"]) if best is not None and best["verified"] else None
         if known is not None:  # the best check's own run: not run again
-            r0 = self.residuals(known.summary, keys)
+            r0, e0 = residuals(known.summary)
         else:
-            r0 = check(centre, "Gauss-Newton 0", True)
+            r0, e0 = check(centre, "Gauss-Newton 0", True)
         say("Gauss-Newton 0", r0)
         J, fresh, mu, it = None, False, 1e-3, 0
         while not state.converged and math.isfinite(cost(r0)) and it < self.options.iterations:
             if J is None:
                 if used + 2 * len(thresholds) + 1 > budget:
                     break
-                cols = [similar / tol] if young_t is not None else []
+                cols = [e0] if young_t is not None else []
                 for n in thresholds:
                     pair = []
                     for sign in (1.0, -1.0):
                         v = dict(centre)
                         v[n] = float(np.clip(v[n] * math.exp(sign * h), *BOUNDS[n]))
-                        pair.append((check(v, f"Gauss-Newton {it}: {n} x{math.exp(sign * h):.3f}", False),
+                        pair.append((check(v, f"Gauss-Newton {it}: {n} x{math.exp(sign * h):.3f}", False)[0],
                                      math.log(v[n] / centre[n])))
                     (rp, xp), (rm, xm) = pair
-                    cols.append((rp - rm) / (xp - xm) if xp != xm else np.full(len(keys), math.nan))
+                    cols.append((rp - rm) / (xp - xm) if xp != xm else np.full(len(rows), math.nan))
                 J, fresh = np.stack(cols, axis=1), True
-                self.log(f"Gauss-Newton {it}: d residual / d log parameter (tolerances), rows {', '.join(keys)}, "
+                self.log(f"Gauss-Newton {it}: d residual / d log parameter (tolerances), rows {', '.join(rows)}, "
                          f"columns {', '.join(names)}: " + "; ".join(" ".join(f"{x:+.3g}" for x in row) for row in J))
                 if state.converged:
                     break
@@ -967,15 +1038,15 @@ class Fitter:
                 v[n] = float(np.clip(centre[n] * math.exp(d), *BOUNDS.get(n, (0.0, math.inf))))
             dx = np.array([math.log(v[n] / centre[n]) for n in names])
             label = f"Gauss-Newton {it}"
-            r1 = check(v, label, True)
+            r1, e1 = check(v, label, True)
             self.log(f"{label}: step " + ", ".join(f"{n} x{math.exp(d):.3f}" for n, d in zip(names, dx)))
             say(label, r1)
             if cost(r1) < cost(r0):
                 if dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken (E_b's column is exact)
                     J = J + np.outer((r1 - r0) - J @ dx, dx) / (dx @ dx)
                     if young_t is not None:
-                        J[:, 0] = similar / tol
-                r0, centre, fresh, mu = r1, v, False, max(mu / 3.0, 1e-6)
+                        J[:, 0] = e1
+                r0, e0, centre, fresh, mu = r1, e1, v, False, max(mu / 3.0, 1e-6)
             elif fresh:
                 mu *= 10.0  # the measured Jacobian over-stepped: a shorter, more gradient-like step
             else:
@@ -1435,6 +1506,20 @@ class Fitter:
                             "status": "not fitted: the fit runs UCS tests only (bpmjax brazilian measures it)"}
         best = best_check(state.checks)
         missed = [k for k in self._judged(state.reachable) if metrics[k]["status"] != "within tolerance"]
+        curve = None
+        if self.curve_judged:
+            grid, lab, peak = self._lab
+            rms = s.get("curve_rms_fraction", math.nan)
+            met = rms <= self.options.curve_tolerance
+            curve = {"rms_misfit_fraction": rms, "rms_misfit_mpa": rms * peak, "tolerance": self.options.curve_tolerance,
+                     "status": "within tolerance" if met else "outside tolerance",
+                     "lab_peak_mpa": peak, "strain_fractions_of_lab_peak": list(CURVE_FRACTIONS),
+                     "strain": [float(e) for e in grid], "lab_stress_mpa": [float(v) for v in lab],
+                     "simulated_stress_mpa": s.get("curve_stress_mpa"),
+                     "what": ("the mean simulated stress at these strains of the lab's rising branch (the metrics' strain "
+                              "measure); RMS misfit over the lab's peak stress; met when at most the tolerance")}
+            if not met:
+                missed.append("curve")
         if not s["quasi_static"]:
             status = (f"failed: the best check is not quasi-static (platen stresses differ by "
                       f"{s['quasi_static_error'] * 100:.1f} %) after {QS_RETRIES} slower runs")
@@ -1465,6 +1550,7 @@ class Fitter:
             "converged": status.startswith("converged"),
             "best_check": best["source"],
             "checks": [{k: v for k, v in c.items()} for c in state.checks],
+            **({"curve": curve} if curve is not None else {}),
             "platen_speed_factor": best["speed_factor"],
             # every hard check is the mean over these disorder seeds ([beams] seed of each realisation)
             "seeds": list(s.get("seeds", [int(self.base_config["beams"]["seed"])])),
@@ -1577,6 +1663,11 @@ class Fitter:
             ax[1].plot(xs[qs & run], err[qs & run], "o", color=f"C{j}")
             ax[1].plot(xs[~qs & run], err[~qs & run], "o", mfc="none", color=f"C{j}")
             ax[1].plot(xs[~run], err[~run], "x", color=f"C{j}")
+        if self.curve_judged:  # the lab curve: its RMS misfit in units of the tolerance (one-sided: >= 0)
+            err = np.array([ch["achieved"].get("curve_rms_fraction", math.nan) for ch in checks]) / self.options.curve_tolerance
+            ax[1].plot(xs, err, "-", color="k", label="lab curve (RMS misfit)")
+            ax[1].plot(xs[run], err[run], "o", color="k")
+            ax[1].plot(xs[~run], err[~run], "x", color="k")
         if not qs.all():
             ax[1].plot([], [], "o", mfc="none", color="0.3", label="not quasi-static (cannot be returned)")
         if not run.all():

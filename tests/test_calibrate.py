@@ -132,43 +132,47 @@ def test_resume_continues_at_the_right_iteration(medium, tmp_path):
     assert r_summary["iterations"] == s_summary["iterations"] == 2
 
 
-def _growing(x) -> int:
-    """The length of the prefix of ``x`` that grows strictly (a gauge strain unloads at stress drops)."""
+def _rising(x) -> np.ndarray:
+    """Where ``x`` reaches a new largest value (a gauge strain stalls and unloads at stress drops, before the peak
+    too: its rising points are where the stress is a function of it)."""
     x = np.asarray(x)
-    drops = np.nonzero(np.diff(x) <= 0)[0]
-    return int(drops[0]) + 1 if len(drops) else len(x)
+    return np.concatenate([[True], x[1:] > np.maximum.accumulate(x)[:-1]])
 
 
-@pytest.mark.slow  # 213 s beside another test file (a fit with gradient iterations); benchmarks/validation.py runs it
+@pytest.mark.slow  # ~60 s (the scalings meet it; the Gauss-Newton stage runs only where they do not)
 def test_parameter_recovery_from_a_hard_curve(medium, tmp_path):
-    """A curve simulated by the hard model at chosen parameters, fitted from E_b off by 2 and both
-    thresholds off by 1.5: E within 2 %, UCS within 3 % and the curve misfit small (hard re-run)."""
+    """A curve simulated by the hard model at chosen parameters (one seed; the lab strain the gauge's rising points,
+    through the peak), fitted from E_b off by 2 and both thresholds off by 1.5: E within 2 %, UCS within 3 %, the
+    curve judged and met, its misfit small at every lab point to the peak (computed here), and the parameters back
+    within 10 %.  (Until session 13 this test cut the lab curve where the gauge first stalled, before the peak, and
+    failed.)"""
     from calibrate.targets import LabCurve
 
     base = fitter(medium, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), config=SLOWER)
     truth = dict(base.values)
     lab = base.hard_run(truth).curve
-    # the lab's strain is the gauge's (the metrics' default), as long as it grows (it unloads after the peak)
-    gauge = np.asarray(lab["gauge_axial_strain"])
-    n = _growing(gauge)
-    curve = LabCurve(axial_strain=gauge[:n], axial_stress_mpa=np.asarray(lab["axial_stress_MPa"])[:n])
+    gauge, stress = np.asarray(lab["gauge_axial_strain"]), np.asarray(lab["axial_stress_MPa"])
+    up = _rising(gauge)
+    curve = LabCurve(axial_strain=gauge[up][1:], axial_stress_mpa=stress[up][1:])
+    assert curve.reached_peak and curve.axial_stress_mpa.max() >= 0.98 * stress.max()
     from bpmjax.scenes.metrics import ucs_metrics
 
     m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
     targets = SummaryTargets(young_gpa=m["young_tangent"] / 1e3, ucs_mpa=m["ucs"], tolerance={"young_gpa": 0.02, "ucs_mpa": 0.03})
-    f = fitter(medium, targets, config=SLOWER, curve=curve, iterations=2, check_every=1,
-               fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
+    f = fitter(medium, targets, config=SLOWER, curve=curve, iterations=2, fit=("youngs_modulus", "strain_threshold", "angle_threshold"))
     f.values.update(youngs_modulus=2.0 * truth["youngs_modulus"], strain_threshold=1.5 * truth["strain_threshold"],
                     angle_threshold=1.5 * truth["angle_threshold"])
     summary, params, final = f.run(str(tmp_path), progress=False)
+    assert summary["converged"], summary["status"]
     got = summary["metrics"]
     assert abs(got["young_gpa"]["relative_error"]) <= 0.02
     assert abs(got["ucs_mpa"]["relative_error"]) <= 0.03
-    # curve misfit on the lab strains up to its peak, relative to the peak stress
+    assert summary["curve"]["rms_misfit_fraction"] <= summary["curve"]["tolerance"] == 0.05
+    # the misfit at every lab point up to its peak, relative to the peak stress, on the returned run's rising points
     c = final.curve
-    k = int(np.argmax(curve.axial_stress_mpa))
-    up = _growing(c["gauge_axial_strain"])
-    sim = np.interp(curve.axial_strain[: k + 1], c["gauge_axial_strain"][:up], c["axial_stress_MPa"][:up])
+    k = curve.peak_index
+    sim_up = _rising(c["gauge_axial_strain"])
+    sim = np.interp(curve.axial_strain[: k + 1], c["gauge_axial_strain"][sim_up], c["axial_stress_MPa"][sim_up])
     misfit = np.sqrt(np.mean((sim - curve.axial_stress_mpa[: k + 1]) ** 2)) / m["ucs"]
     assert misfit < 0.05
     # and the parameters themselves come back (the scalings are exact up to the network's nonlinearity)
@@ -308,13 +312,13 @@ class _StandIn:
         return self._fitter.ucs_setup(self._values, "hard", self._speed_factor)
 
 
-def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None, stand_in=None, **opts):
+def _stand_in_fitter(specimen, targets, runs, interrupt_after=None, setups=None, stand_in=None, curve=None, **opts):
     """A fitter whose hard runs are ``_StandIn`` (counted in ``f.calls``; the call after ``interrupt_after``
     raises KeyboardInterrupt, as Ctrl-C would); ``setups``: another stand-in fitter's built set-ups; ``stand_in``:
-    another class of the same signature."""
+    another class of the same signature; ``curve``: a lab curve."""
     stand_in = stand_in or _StandIn
-    f = fitter(specimen, targets, iterations=0, scale_runs=runs, fit=("youngs_modulus", "strain_threshold", "angle_threshold"),
-               **opts)
+    f = fitter(specimen, targets, curve=curve, iterations=0, scale_runs=runs,
+               fit=("youngs_modulus", "strain_threshold", "angle_threshold"), **opts)
     e0, t0 = f.values["youngs_modulus"], f.values["angle_threshold"]
     f.calls = 0
     if setups is not None:
@@ -683,6 +687,65 @@ def test_gauss_newton_recovers_the_strength_parameters_of_power_laws(specimen, t
         assert params[k]["value"] == pytest.approx(truth[k], rel=0.01), k
     assert any(c["source"].startswith("Gauss-Newton") for c in summary["checks"])
     assert f.calls <= 4 + 2 + 6 + 4  # scaling (two passes), one Jacobian of three thresholds, a few steps
+
+
+class _CurveShape(_StandIn):
+    """A stand-in whose peak strain also moves with the strain threshold (x kε^0.5) and whose curve's shape only the
+    Weibull modulus sets: σ = UCS (1 - (1 - ε/ε_p)^n), n = 2 km, to the peak, then a linear drop.  E, UCS and peak
+    strain leave m free; the curve's points determine it."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        ke = values["strain_threshold"] / fitter.e_th0
+        n = 2.0 * values["weibull_modulus"] / fitter.m0
+        ucs, peak = self.summary["ucs_mpa"], self.summary["peak_strain"] * ke ** 0.5
+        self.summary["peak_strain"] = peak
+        eps = np.linspace(0.0, 1.3 * peak, 61)
+        x = eps / peak
+        stress = np.where(x <= 1.0, ucs * (1.0 - np.abs(1.0 - x) ** n), ucs * (1.0 - 1.5 * (x - 1.0)))
+        self.curve = {"axial_strain": eps, "axial_stress_MPa": stress, "gauge_axial_strain": eps}
+
+
+def _curve_shape_fitter(specimen, curve=None):
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, peak_strain=3e-3,
+                             tolerance={k: 0.005 for k in ("young_gpa", "ucs_mpa", "peak_strain")})
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_CurveShape, curve=curve, curve_tolerance=0.005)
+    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+    f.options.iterations, f.options.feature_runs = 10, 30
+    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    return f
+
+
+def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, tmp_path):
+    """A lab curve (the stand-in at the truth) among the Gauss-Newton residuals: from E_b x 1.3, the strain threshold
+    x 2 and the Weibull modulus x 1.5 the fit meets E, UCS, peak strain and the curve, and comes back to the truth
+    (1 %), the Weibull modulus included; with the same summary targets and no curve it does not (m is free)."""
+    from calibrate.targets import LabCurve
+
+    probe = _curve_shape_fitter(specimen)
+    truth = dict(probe.values)
+    lab = probe.simulate_hard(truth).curve
+    curve = LabCurve(axial_strain=lab["axial_strain"][1:], axial_stress_mpa=lab["axial_stress_MPa"][1:])
+    start = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
+                 weibull_modulus=1.5 * truth["weibull_modulus"])
+    got = {}
+    for name, c in (("curve", curve), ("summary", None)):
+        f = _curve_shape_fitter(specimen, c)
+        f.values = start
+        assert f.stage3() == "gauss-newton" and f.curve_judged == (c is not None)
+        got[name] = f.run(str(tmp_path / name), progress=False) + (f.calls,)
+    summary, params, final, calls = got["curve"]
+    assert summary["converged"], summary["status"]
+    assert summary["curve"]["status"] == "within tolerance" and summary["curve"]["rms_misfit_fraction"] <= 0.005
+    assert summary["curve"]["simulated_stress_mpa"] == pytest.approx(final.summary["curve_stress_mpa"])
+    for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus"):
+        assert params[k]["value"] == pytest.approx(truth[k], rel=0.01), k
+    assert calls <= 30
+    # the curve's misfit is one-sided in the plot's and the checks' figures: the first check's is large
+    assert summary["checks"][0]["achieved"]["curve_rms_fraction"] > summary["curve"]["tolerance"]
+    summary, params, _, _ = got["summary"]
+    assert "curve" not in summary
+    assert abs(params["weibull_modulus"]["value"] / truth["weibull_modulus"] - 1.0) > 0.1
 
 
 @pytest.mark.slow  # ~6 min on 2 cores (about 30 eight-seed checks); benchmarks/bench_recovery.py measures the rest
