@@ -3,12 +3,15 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
 
     python benchmarks/bench_recovery.py                  # 242 spheres (the tests' 10 mm x 20 mm), 8 seeds, ~10 min
     python benchmarks/bench_recovery.py --truth-seeds 100 --truth-k 16   # targets from 16 other seeds (the issue's)
+    python benchmarks/bench_recovery.py --curve          # the truth's mean curve as the lab curve, with E, UCS, peak strain
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
 
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
 act: at the default ratio the strain term is negligible in compression and no UCS figure sees the strain threshold).
 Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
-with ``--tolerance`` (the lateral strain twice it).  By default the truth's seeds are the fit's own (0..K-1): the
+with ``--tolerance`` (the lateral strain twice it).  With ``--curve``: the truth's mean curve (its rising points on the
+gauge) is the lab curve, judged by its RMS misfit (``--curve-tolerance``, default ``--tolerance``), beside E, UCS and
+peak strain, the figures a lab curve gives.  By default the truth's seeds are the fit's own (0..K-1): the
 fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
 and whether the stage finds them, apart from seed noise.  Printed and written as ``recovery.json`` into ``--out``
 (default benchmarks/results) with the machine's load.
@@ -37,6 +40,8 @@ def main(argv=None):
     p.add_argument("--tolerance", type=float, default=0.01, help="relative tolerance of the targets (default 0.01)")
     p.add_argument("--feature-runs", type=int, default=24, help="Gauss-Newton checks at most (default 24)")
     p.add_argument("--speed", type=float, default=0.4, help="platen speed at the config's modulus, m/s (default 0.4)")
+    p.add_argument("--curve", action="store_true", help="the truth's mean curve as the lab curve, with E, UCS and peak strain")
+    p.add_argument("--curve-tolerance", type=float, default=None, help="RMS misfit of the curve over its peak (default --tolerance)")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
@@ -57,7 +62,8 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as work:
         out = recover(sp, cfg, truth, START, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
-                      iterations=2 if a.tiny else 12, uncertainty=not a.tiny)
+                      iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
+                      curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance)
     out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
     for k, e in out["parameter_error"].items():
         ident = out.get("identifiable", {}).get(k)
@@ -67,10 +73,15 @@ def main(argv=None):
     print(f"threshold ratio error {out['threshold_ratio_error'] * 100:+.1f} %")
     for k, m in out["metrics"].items():
         print(f"{k:<24} target {m['target']:.4g}  achieved {m['achieved']:.4g}  error {m['relative_error'] * 100:+.2f} %")
+    if a.curve:
+        c = out["curve"]
+        print(f"{'curve':<24} RMS misfit {c['rms_misfit_mpa']:.3g} MPa = {c['rms_misfit_fraction'] * 100:.2f} % of the "
+              f"lab's peak (tolerance {c['tolerance'] * 100:g} %)")
     print(f"{out['status']}; {out['checks']} checks, {out['member_runs']} member runs, {out['wall_seconds']:.0f} s "
           f"(load {machine['load_avg_1min']:.2f} before)")
     name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else
                                            f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
+    name += "_curve" if a.curve else ""
     save_results(name, out, a.out)
     return 0
 

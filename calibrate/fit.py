@@ -466,6 +466,8 @@ class Fitter:
             res = _Recalled(self, values, speed_factor, entry)
         else:
             res = self.simulate_hard(values, speed_factor)
+            if self._lab is not None and getattr(res, "members", None):  # each seed's curve points (the covariance)
+                res.summary = {**res.summary, "seed_curve_stress_mpa": [self.curve_stress(m).tolist() for m in res.members]}
             curve = getattr(res, "curve", None)
             self._record(key, {"summary": res.summary,
                                "curve": None if curve is None else {k: np.asarray(v).tolist() for k, v in curve.items()}})
@@ -1440,10 +1442,18 @@ class Fitter:
         S = sens.sensitivity(final.summary, perturbed, names, self.young_key, lower=lower)
         keys = [k for k in self._judged(state.reachable) if k in sens.ROW]
         rows = [sens.ROW[k] for k in keys]
-        lap = sens.laplace(S, rows, names, self.noise(final.summary, keys))
+        noise, rows_all, curve_rows = self.noise(final.summary, keys), S, None
+        if self.curve_judged:  # the lab curve's points: their rows below the features', their seed covariance apart
+            curve_rows = self.curve_sensitivity(final.summary, perturbed, lower, names)
+            rows_all = np.vstack([S, curve_rows])
+            rows = rows + list(range(len(S), len(rows_all)))
+            c = self.curve_noise(final.summary)
+            noise = np.block([[noise, np.zeros((len(noise), len(c)))], [np.zeros((len(c), len(noise))), c]])
+        lap = sens.laplace(rows_all, rows, names, noise)
+        judged = keys + (["curve"] if curve_rows is not None else [])
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
-                                 f"not identifiable by the targets {', '.join(keys)} (sd of its log {lap['sigma_log'][n]:.2f})"))
+                                 f"not identifiable by the targets {', '.join(judged)} (sd of its log {lap['sigma_log'][n]:.2f})"))
         self._band = predicted_band(final.curve, {n: curves[(n, 1.0)] for n in perturbed}, names,
                                     np.asarray(lap["covariance"]), sens.STEP, self.base_config["loading"]["strain_measure"],
                                     lower={n: curves[(n, -1.0)] for n in lower})
@@ -1451,12 +1461,50 @@ class Fitter:
         report = {"features": list(sens.FEATURES), "parameters": names, "matrix": S.tolist(), "log_step": sens.STEP,
                   "scheme": "central differences (+-log_step, the same seeds); E_b by similarity",
                   "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
-                  "targets": keys, "seeds": list(final.summary.get("seeds", [])), **lap,
+                  "targets": judged, "seeds": list(final.summary.get("seeds", [])), **lap,
+                  **({} if curve_rows is None else {"curve_rows": {
+                      "strain_fractions_of_lab_peak": list(CURVE_FRACTIONS), "matrix": curve_rows.tolist(),
+                      "what": "d log(mean stress at the strain) / d log(parameter), rows below the features' in the "
+                              "covariance; their noise is the seeds' covariance of the points / K, shrunk halfway to "
+                              "its diagonal (9 points from K seeds: singular otherwise), not correlated with the "
+                              "features' (an approximation)"}}),
                   "units": "matrix: d log(feature) / d log(parameter); sigma_log: standard deviation of the log "
                            "parameter (about its relative error); features: young (the target's kind), poisson, UCS, "
                            "peak strain, crack initiation stress / UCS, BTS, |lateral strain at the peak|, post-peak "
                            "modulus"}
         return state, report
+
+    def curve_sensitivity(self, summary: dict, perturbed: dict, lower: dict, names) -> np.ndarray:
+        """(points, parameters): d log(mean stress at each lab grid strain) / d log(parameter) at a check, central
+        differences of the checks at e^+-STEP (``perturbed``, ``lower``: their summaries), E_b's column 1
+        (similarity)."""
+        def log_points(s):
+            v = np.asarray(s.get("curve_stress_mpa", np.full(len(CURVE_FRACTIONS), np.nan)), np.float64)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                return np.where(v > 0, np.log(np.where(v > 0, v, 1.0)), np.nan)
+
+        cols = []
+        for n in names:
+            if n == "youngs_modulus":
+                cols.append(np.ones(len(CURVE_FRACTIONS)))
+            elif n in lower:
+                cols.append((log_points(perturbed[n]) - log_points(lower[n])) / (2.0 * sens.STEP))
+            else:
+                cols.append((log_points(perturbed[n]) - log_points(summary)) / sens.STEP)
+        return np.stack(cols, axis=1)
+
+    def curve_noise(self, summary: dict) -> np.ndarray:
+        """Covariance of the log mean stress at the lab grid's strains: the seeds' covariance / K, shrunk halfway to its
+        diagonal (nine points from K seeds is singular for K <= 9); with one seed, or a point not positive, each
+        point's variance is the curve's tolerance squared x the points (the curve counting as one target, as in the
+        Gauss-Newton residuals)."""
+        per = np.asarray(summary.get("seed_curve_stress_mpa", []), np.float64)
+        tol = np.eye(len(CURVE_FRACTIONS)) * self.options.curve_tolerance ** 2 * len(CURVE_FRACTIONS)
+        if per.ndim != 2 or per.shape[0] < 2 or not np.all(per > 0):
+            return tol
+        cov = np.cov(np.log(per), rowvar=False, ddof=1) / per.shape[0]
+        cov = 0.5 * (cov + np.diag(np.diag(cov)))
+        return cov if np.all(np.diag(cov) > 0) else tol
 
     def _report(self, out_dir, final, state: FitState, wall, uncertainty: dict | None = None):
 

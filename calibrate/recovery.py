@@ -6,6 +6,10 @@ truth and the fit's model differ by seed noise, as a lab's specimens differ from
 starts from ``start`` and must come back.  What is judged: each parameter's relative error, each target's
 (from the fit's own best check), and the cost in hard checks (K-seed ensembles) and in member runs.
 
+With ``curve=True`` the truth's mean curve is the lab curve as well (``synthetic_curve``: its rising points on the
+metrics' strain measure, through the peak) and the summary targets are ``CURVE_KEYS``: what a lab curve gives, the
+fit judging the curve's points beside them (``FitOptions.curve_tolerance``).
+
 Used by ``tests/test_calibrate.py`` (a small specimen) and ``benchmarks/bench_recovery.py`` (the default one).
 """
 from __future__ import annotations
@@ -13,9 +17,13 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
+
+from bpmjax.scenes.ucs import metric_strain
+
 from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
-from .targets import SummaryTargets, crack_initiation_ratio_of
+from .targets import LabCurve, SummaryTargets, crack_initiation_ratio_of
 
 #: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
 #: terms of the breakage measure act) and the lateral strain at the peak (the one that sees the Weibull modulus,
@@ -23,6 +31,8 @@ from .targets import SummaryTargets, crack_initiation_ratio_of
 #: (a seed that drops within one curve point has a huge one), measured to move by 2.6 -> 10 tolerances (15 %) under a
 #: float32 re-run at a similar point, so it misleads the steps.
 KEYS = ("young_gpa", "ucs_mpa", "peak_strain", "peak_lateral_strain", "crack_initiation_ratio")
+#: the summary targets beside a synthetic lab curve: those a lab curve gives (``targets_from_curve``, no lateral strain)
+CURVE_KEYS = ("young_gpa", "ucs_mpa", "peak_strain")
 FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
 
 
@@ -45,6 +55,22 @@ def synthetic_targets(fitter: Fitter, truth: dict, seeds, keys=KEYS, tolerance: 
     """(SummaryTargets, the ensemble's summary): the seed means over ``seeds`` of the hard UCS test at ``truth``
     (``fitter``'s config and specimen, its platen speed), as targets with ``tolerance`` (relative, per key; 3 %
     where not given)."""
+    targets, res = _synthetic(fitter, truth, seeds, keys, tolerance)
+    return targets, res.summary
+
+
+def synthetic_curve(fitter: Fitter, result) -> LabCurve:
+    """A seed ensemble's mean curve as a lab curve: stress against the metrics' strain measure at the points that each
+    reach a new largest strain (the gauge stalls and unloads at stress drops), the first (zero) point left out."""
+    eps = np.asarray(metric_strain(fitter.base_config, result.curve), np.float64)
+    sig = np.asarray(result.curve["axial_stress_MPa"], np.float64)
+    rising = np.concatenate([[True], eps[1:] > np.maximum.accumulate(eps)[:-1]])
+    return LabCurve(axial_strain=eps[rising][1:], axial_stress_mpa=sig[rising][1:],
+                    source="synthetic: the model's mean curve at known parameters")
+
+
+def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
+    """(SummaryTargets, the ensemble's result) of ``synthetic_targets``."""
     res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run()
     s = res.summary
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
@@ -53,23 +79,30 @@ def synthetic_targets(fitter: Fitter, truth: dict, seeds, keys=KEYS, tolerance: 
         raise ValueError(f"the truth's ensemble gives no {', '.join(bad)} (a member that never fell to 70 % of its "
                          f"peak has no post-peak modulus): choose other parameters or a longer strain limit")
     tol = {k: (tolerance or {}).get(k, 0.03) for k in keys}
-    return SummaryTargets(**values, tolerance=tol, source="synthetic: the model's seed mean at known parameters"), s
+    return SummaryTargets(**values, tolerance=tol, source="synthetic: the model's seed mean at known parameters"), res
 
 
 def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 8, truth_seeds=range(100, 116),
             tolerance: dict | None = None, feature_runs: int = 24, iterations: int = 12, out_dir: str, log=print,
-            threads=None, uncertainty: bool = False) -> dict:
+            threads=None, uncertainty: bool = False, curve: bool = False,
+            curve_tolerance: float = 0.05) -> dict:
     """Fit the synthetic targets of ``truth`` from ``truth`` x ``start_factors`` ({name: factor}) and report:
     {"truth", "start", "fitted", "parameter_error" {name: relative}, "metrics" (the fit's summary entries),
     "status", "converged", "checks", "member_runs", "forward_equivalents", "wall_seconds", "targets", and with
-    ``uncertainty`` "identifiable" / "sigma_relative" {name: ...} from the fit's Laplace covariance}."""
+    ``uncertainty`` "identifiable" / "sigma_relative" {name: ...} from the fit's Laplace covariance}.  ``curve``: the
+    truth's mean curve is the lab curve too, and the summary targets are CURVE_KEYS (the report adds "curve", the
+    fit's curve entry)."""
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
-                         iterations=iterations, method="gauss-newton")
+                         iterations=iterations, method="gauss-newton",
+                         curve_tolerance=curve_tolerance)
     probe = _probe(specimen, config, options)
     t0 = time.perf_counter()
-    targets, truth_summary = synthetic_targets(probe, truth, truth_seeds, tolerance=tolerance)
+    keys = CURVE_KEYS if curve else KEYS
+    targets, truth_result = _synthetic(probe, truth, truth_seeds, keys, tolerance)
+    truth_summary = truth_result.summary
+    lab = synthetic_curve(probe, truth_result) if curve else None
     truth_wall = time.perf_counter() - t0
-    f = Fitter(targets, config=config, specimen=specimen, options=options, log=log)
+    f = Fitter(targets, curve=lab, config=config, specimen=specimen, options=options, log=log)
     start = dict(truth)
     for k, factor in start_factors.items():
         start[k] = truth[k] * factor
@@ -87,11 +120,12 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
             "parameter_error": {k: fitted[k] / truth[k] - 1.0 for k in FITTED},
             "threshold_ratio_error": (fitted["angle_threshold"] / fitted["strain_threshold"])
                                      / (truth["angle_threshold"] / truth["strain_threshold"]) - 1.0,
-            "metrics": {k: summary["metrics"][k] for k in KEYS},
+            "metrics": {k: summary["metrics"][k] for k in keys},
+            **({"curve": summary["curve"]} if curve else {}),
             "targets": targets.values(), "tolerance": dict(targets.tolerance),
             "truth_seeds": list(truth_seeds), "seeds": seeds, "status": summary["status"],
             "converged": bool(summary["converged"]), "checks": len(summary["checks"]),
             "member_runs": int(summary["simulations"]) * seeds,
             "forward_equivalents": float(summary["forward_equivalents"]), "wall_seconds": wall,
             "truth_wall_seconds": truth_wall,
-            "truth_spread": {k: truth_summary["seed_spread"].get(k) for k in KEYS if k in truth_summary["seed_spread"]}}
+            "truth_spread": {k: truth_summary["seed_spread"].get(k) for k in keys if k in truth_summary["seed_spread"]}}

@@ -711,7 +711,7 @@ def _curve_shape_fitter(specimen, curve=None):
                              tolerance={k: 0.005 for k in ("young_gpa", "ucs_mpa", "peak_strain")})
     f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_CurveShape, curve=curve, curve_tolerance=0.005)
     f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
-    f.options.iterations, f.options.feature_runs = 10, 30
+    f.options.iterations, f.options.feature_runs, f.options.uncertainty = 10, 30, True
     f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
     return f
 
@@ -719,7 +719,8 @@ def _curve_shape_fitter(specimen, curve=None):
 def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, tmp_path):
     """A lab curve (the stand-in at the truth) among the Gauss-Newton residuals: from E_b x 1.3, the strain threshold
     x 2 and the Weibull modulus x 1.5 the fit meets E, UCS, peak strain and the curve, and comes back to the truth
-    (1 %), the Weibull modulus included; with the same summary targets and no curve it does not (m is free)."""
+    (1 %), the Weibull modulus included, and the Laplace covariance (the curve's rows in it) calls m identifiable; with
+    the same summary targets and no curve it does not come back and is reported not identifiable."""
     from calibrate.targets import LabCurve
 
     probe = _curve_shape_fitter(specimen)
@@ -740,12 +741,33 @@ def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, 
     assert summary["curve"]["simulated_stress_mpa"] == pytest.approx(final.summary["curve_stress_mpa"])
     for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus"):
         assert params[k]["value"] == pytest.approx(truth[k], rel=0.01), k
-    assert calls <= 30
+    assert calls <= 30 + 6  # the fit, then the sensitivity's two checks per threshold
+    assert params["weibull_modulus"]["identifiable"] and summary["sensitivity"]["targets"][-1] == "curve"
+    assert np.asarray(summary["sensitivity"]["curve_rows"]["matrix"]).shape == (9, 4)
     # the curve's misfit is one-sided in the plot's and the checks' figures: the first check's is large
     assert summary["checks"][0]["achieved"]["curve_rms_fraction"] > summary["curve"]["tolerance"]
     summary, params, _, _ = got["summary"]
     assert "curve" not in summary
     assert abs(params["weibull_modulus"]["value"] / truth["weibull_modulus"] - 1.0) > 0.1
+    assert params["weibull_modulus"]["identifiable"] is False
+
+
+def test_the_curve_points_noise_is_the_seeds_covariance_made_invertible(specimen):
+    """The lab curve's rows in the Laplace covariance: from K = 8 seeds' points (9 points: a singular sample
+    covariance) the noise is that covariance / K shrunk halfway to its diagonal, invertible, its diagonal the seeds'
+    variance / K; with one seed, each point's variance is the tolerance squared x the points."""
+    from calibrate.targets import LabCurve
+
+    eps = np.linspace(1e-4, 3e-3, 40)
+    f = _curve_shape_fitter(specimen, LabCurve(axial_strain=eps, axial_stress_mpa=1e5 * eps * (1.0 - eps / 6e-3)))
+    rng = np.random.default_rng(0)
+    per = 50.0 * np.exp(rng.normal(0.0, 0.05, (8, 1)) + rng.normal(0.0, 0.01, (8, 9)))  # correlated points
+    noise = f.curve_noise({"seed_curve_stress_mpa": per.tolist()})
+    sample = np.cov(np.log(per), rowvar=False, ddof=1) / 8
+    assert np.linalg.matrix_rank(sample) <= 7 and np.linalg.matrix_rank(noise) == 9
+    np.testing.assert_allclose(np.diag(noise), np.diag(sample), rtol=1e-12)
+    np.testing.assert_allclose(noise - np.diag(np.diag(noise)), 0.5 * (sample - np.diag(np.diag(sample))), rtol=1e-12)
+    np.testing.assert_allclose(f.curve_noise({"seed_curve_stress_mpa": per[:1].tolist()}), np.eye(9) * 0.005**2 * 9)
 
 
 @pytest.mark.slow  # ~6 min on 2 cores (about 30 eight-seed checks); benchmarks/bench_recovery.py measures the rest
