@@ -240,6 +240,11 @@ def _cmd_ucs(args) -> int:
         print(f"bpmjax: error: {failed} (the outputs are written, status 'not quasi-static'; "
               f"pass --allow-dynamic to accept a dynamic test)", file=sys.stderr)
         return 4
+    if not s["peak_reached"] and not args.allow_no_peak and cfg["beams"]["breakage"] != "off":
+        # the outputs hold the curve so far; the status names the limit to raise
+        print(f"bpmjax: error: {s['status']} (the outputs are written; pass --allow-no-peak to accept a test cut "
+              f"short on purpose)", file=sys.stderr)
+        return 4
     return 0
 
 
@@ -294,6 +299,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="accept a run that fails the quasi-static check (platen stresses differ by more than 5 %% before the peak): "
         "warn instead of exiting with code 4",
     )
+    u.add_argument("--allow-no-peak", action="store_true",
+                   help="accept a run that reaches [loading] strain_limit or max_steps before softening (a test cut "
+                   "short on purpose): its summary still says peak_reached false, but the exit code is 0, not 4; "
+                   "runs without breakage ([beams] breakage = \"off\") have no peak and are always accepted")
     _add_run_options(u)
     u.set_defaults(func=_cmd_ucs)
     from bpmjax.packing.cli import add_parser as add_pack

@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bpmjax.core.build import weibull_draws
-from bpmjax.scenes.ucs import CURVE_COLUMNS, judge_quasi_static, run_ucs, summarize
+from bpmjax.scenes.ucs import CURVE_COLUMNS, judge_peak, judge_quasi_static, run_ucs, summarize
 
 #: the metrics of a member's summary whose spread over the seeds is reported
 SPREAD_METRICS = ("young_gpa", "young_secant_gpa", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_mpa",
@@ -157,7 +157,9 @@ class SeedEnsemble:
         # strains; it is kept as mean_curve)
         add_seed_figures(summary, per, SPREAD_METRICS)
         summary["mean_curve"] = {k: float(of_mean[k]) for k in SPREAD_METRICS}
+        summary["peak_reached"] = all(p.get("peak_reached", True) for p in per)  # every member softened past its peak
         judge_quasi_static(summary, "UCS (the worst seed): top and bottom platen stresses", setup.speed, quasi_static)
+        judge_peak(summary, setup)
         summary["units"] += ("; metrics: means over the seeds of each seed's metric; seed_spread: their standard "
                              "deviation over the seeds, in each metric's unit; mean_curve: the metrics of the mean curve")
         return EnsembleResult(curve, summary, members, setup, steps, wall)

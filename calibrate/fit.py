@@ -642,6 +642,8 @@ class Fitter:
                 unmeasured = True
                 continue
             worst = max(worst, err if math.isfinite(err) else math.inf)
+        if summary.get("peak_reached") is False:  # its UCS and peak strain are lower bounds: not met, ranked after
+            unmeasured = True
         if self.curve_judged:
             if "curve_rms_fraction" not in summary:  # a check without its curve: ranked after every measured one
                 unmeasured = True

@@ -77,7 +77,7 @@ def test_member_equals_the_ucs_command_of_the_same_parameters(setup, batched, tm
                        f"[loading]\nstrain_limit = {STRAIN_END * factor!r}\n")
         out = tmp_path / f"out{i}"
         code = main(["ucs", "--config", str(cfg), "--specimen", str(tmp_path / "spec.h5"), "--out", str(out),
-                     "--quiet", "--allow-dynamic"])
+                     "--quiet", "--allow-dynamic", "--allow-no-peak"])
         assert code == 0
         summary = json.loads((out / "summary.json").read_text())
         for key in ("ucs_mpa", "young_gpa", "young_secant_gpa", "poisson", "peak_strain", "broken_fraction"):

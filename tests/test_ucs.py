@@ -184,6 +184,23 @@ def test_cli_outputs_and_summary_recomputed_from_curve(tmp_path, specimen):
     assert platen["peak_strain"] == pytest.approx(ind["peak_strain"], rel=1e-6)
     assert platen["young_gpa"] == pytest.approx(ind["young_gpa"], rel=1e-4)
     assert platen["poisson"] == pytest.approx(ind["poisson"], rel=1e-4, abs=1e-6)
+    assert summary["peak_reached"] is True
+    # the same test cut at 0.2 % strain, before its peak: written, flagged, and exit code 4 (goal not reached)
+    cfg.write_text(cfg.read_text().replace("strain_limit = 0.012", "strain_limit = 0.002"))
+    cut = tmp_path / "cut"
+    # (--allow-dynamic: at 0.4 m/s the short run is not quasi-static either, which alone exits 4)
+    assert main(["ucs", "--config", str(cfg), "--specimen", str(spec_path), "--out", str(cut), "--quiet", "--allow-dynamic"]) == 4
+    short = json.loads((cut / "summary.json").read_text())
+    assert short["peak_reached"] is False and short["status"].startswith("no peak")
+    assert "strain_limit = 0.002" in short["status"] and "raise [loading] strain_limit" in short["status"]
+    # its "UCS" is the last stress, below the whole run's peak: a lower bound, as the status says
+    with open(cut / "curve.csv") as fh:
+        stress = [float(r["axial_stress_MPa"]) for r in csv.DictReader(fh)]
+    assert short["ucs_mpa"] == pytest.approx(max(stress), rel=1e-6) and short["ucs_mpa"] < summary["ucs_mpa"]
+    # cut short on purpose: accepted with --allow-no-peak, still flagged in its summary
+    assert main(["ucs", "--config", str(cfg), "--specimen", str(spec_path), "--out", str(tmp_path / "cut2"), "--quiet",
+                 "--allow-dynamic", "--allow-no-peak"]) == 0
+    assert json.loads((tmp_path / "cut2" / "summary.json").read_text())["peak_reached"] is False
 
 
 def test_gauge_and_lateral_strains_of_an_affine_deformation(specimen):

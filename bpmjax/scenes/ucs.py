@@ -799,7 +799,10 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
         wall = res.wall_seconds
         curve = curve_so_far()
         summary = summarize(setup, curve, res.steps, wall)
+        # ended by the stop criterion (softened after its peak), not at the strain or step limit
+        summary["peak_reached"] = bool(points) and bool(until(None, None))
         message = judge_quasi_static(summary, "UCS: top and bottom platen stresses", setup.speed, quasi_static)
+        judge_peak(summary, setup)
         result = UCSResult(curve, summary, setup, res.state, res.steps, wall)
         if out_dir is not None:
             if writer is not None:
@@ -826,6 +829,24 @@ def judge_quasi_static(summary: dict, what: str, speed: float, quasi_static: str
     if quasi_static == "warn":
         warnings.warn(message, stacklevel=3)
     return message
+
+
+def judge_peak(summary: dict, setup: UCSSetup) -> bool:
+    """A run that stopped at its strain or step limit before softening (``summary["peak_reached"]`` false) has no
+    peak: its UCS and peak strain are the largest stress so far and its strain, lower bounds.  The status says so and
+    names the limit to raise (after the quasi-static verdict, kept in it); returns ``peak_reached``.  Without breakage
+    (``[beams] breakage = "off"``: an elastic test) there is no peak to reach, and the status is left as it is."""
+    if summary.get("peak_reached", True):
+        return True
+    if setup.config["beams"]["breakage"] == "off":
+        return False
+    ld = setup.config["loading"]
+    text = (f"no peak: the run reached its limit ([loading] strain_limit = {ld['strain_limit']:g} or max_steps = "
+            f"{ld['max_steps']}, {summary['steps']} steps) before the stress fell below stop_fraction = "
+            f"{ld['stop_fraction']:g} x its peak; ucs_mpa and peak_strain are the largest stress so far and its strain "
+            f"(lower bounds); raise [loading] strain_limit")
+    summary["status"] = text if summary.get("status") == "complete" else f"{text}; {summary.get('status')}"
+    return False
 
 
 def write_curve(curve: dict, out_dir: str, columns=CURVE_COLUMNS):
