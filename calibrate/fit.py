@@ -77,7 +77,7 @@ from bpmjax.core.errors import InputError
 from bpmjax.io.jsonfile import write_json
 from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import write_specimen
-from bpmjax.scenes.metrics import ucs_metrics
+from bpmjax.scenes.metrics import rising_points, ucs_metrics
 from bpmjax.scenes.ucs import (QS_WARN, STRAIN_COLUMN, build_ucs, candidate_params, config_of, config_toml, load_config,
                                metric_strain, replace_config, run_ucs)
 
@@ -492,7 +492,7 @@ class Fitter:
         reached (continuous as that strain crosses a grid point)."""
         eps = np.asarray(metric_strain(self.base_config, curve), np.float64)
         sig = np.asarray(curve["axial_stress_MPa"], np.float64)
-        rising = np.concatenate([[True], eps[1:] > np.maximum.accumulate(eps)[:-1]])
+        rising = rising_points(eps)
         return np.interp(self._lab[0], eps[rising], sig[rising])
 
     def curve_figures(self, stress) -> dict:

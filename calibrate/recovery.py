@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from bpmjax.scenes.metrics import rising_points
 from bpmjax.scenes.ucs import metric_strain
 
 from .ensemble import SeedEnsemble
@@ -64,7 +65,7 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
     reach a new largest strain (the gauge stalls and unloads at stress drops), the first (zero) point left out."""
     eps = np.asarray(metric_strain(fitter.base_config, result.curve), np.float64)
     sig = np.asarray(result.curve["axial_stress_MPa"], np.float64)
-    rising = np.concatenate([[True], eps[1:] > np.maximum.accumulate(eps)[:-1]])
+    rising = rising_points(eps)
     return LabCurve(axial_strain=eps[rising][1:], axial_stress_mpa=sig[rising][1:],
                     source="synthetic: the model's mean curve at known parameters")
 

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from bpmjax.scenes.metrics import FAILURE_DROP, first_branch_end, ucs_metrics
+from bpmjax.scenes.metrics import FAILURE_DROP, first_branch_end, rising_points, ucs_metrics
 
 E1, NU = 20e3, 0.2  # MPa, -
 
@@ -84,3 +84,12 @@ def test_lateral_strain_at_the_peak_and_the_post_peak_modulus_of_a_known_curve()
     short = slice(0, 61 + 10)  # to 75 % of the peak
     assert np.isnan(ucs_metrics(platen[short], sig[short], lat[short])["post_peak_modulus"])
     assert np.isnan(ucs_metrics(platen, sig)["peak_lateral_strain"])  # no lateral strain given
+
+
+def test_rising_points_keep_each_new_largest_strain():
+    """A gauge strain that stalls and unloads: only the points that reach a new largest value are kept (the first
+    one always), so stress read on them is a function of strain."""
+    x = np.array([0.0, 1.0, 1.0, 2.0, 1.5, 1.9, 3.0, 2.0])
+    assert rising_points(x).tolist() == [True, True, False, True, False, False, True, False]
+    assert np.all(np.diff(x[rising_points(x)]) > 0)
+    assert rising_points(np.zeros(0)).tolist() == []

@@ -57,6 +57,14 @@ def labelled(m) -> dict:
     return {LABELS[k][0]: v * LABELS[k][1] for k, v in m.items() if k in LABELS}
 
 
+def rising_points(strain) -> np.ndarray:
+    """Where ``strain`` reaches a new largest value (bool mask, the first point included): the points at which stress
+    is a function of strain.  A gauge strain stalls and unloads at stress drops (before the peak too, by round-off in
+    float32), so a curve compared at given strains is read on these points."""
+    x = np.asarray(strain)
+    return np.concatenate([[True], x[1:] > np.maximum.accumulate(x)[:-1]]) if len(x) else np.zeros(0, bool)
+
+
 def first_branch_end(stress, broken=None, drop: float = FAILURE_DROP, floor: float = BRANCH_FLOOR) -> int:
     """Index of the last point of the first loading branch (see the module docstring)."""
     sig = np.asarray(stress, float)
