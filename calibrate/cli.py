@@ -180,7 +180,8 @@ def _fraction(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="bpmjax-calibrate", description="Calibrate bpmjax beam parameters to lab UCS data by gradients.")
+    parser = argparse.ArgumentParser(prog="bpmjax-calibrate", description="Calibrate bpmjax beam parameters to lab UCS data "
+                                     "(exact scalings, then Gauss-Newton on the seed mean).")
     sub = parser.add_subparsers(dest="command", required=True)
     f = sub.add_parser(
         "fit",

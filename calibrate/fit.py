@@ -52,9 +52,10 @@ gives the status, target, achieved and relative error from that check, and every
 exit code says whether every reachable target was met.
 
 A crack initiation ratio target (``crack_initiation_ratio``, sigma_ci / UCS; achieved: the mean over the seeds of
-each seed's ``crack_initiation_mpa / ucs_mpa``) is judged like the others (report, status, exit code) but no stage
-aims at it (``JUDGED_ONLY``): the fit does not claim it, and a miss is reported as one.  Its seed spread and its row
-of the sensitivity matrix are in the report; it enters the Laplace covariance through that row.
+each seed's ``crack_initiation_mpa / ucs_mpa``) is judged like the others (report, status, exit code) and only the
+Gauss-Newton stage aims at it (``JUDGED_ONLY``: the scalings and the gradient loss have no term for it); a miss is
+reported as one.  Its seed spread and its row of the sensitivity matrix are in the report; it enters the Laplace
+covariance through that row.
 """
 from __future__ import annotations
 
@@ -71,6 +72,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from scipy.linalg import block_diag
 from tqdm import tqdm
 
 from bpmjax.core.errors import InputError
@@ -398,6 +400,8 @@ class Fitter:
             self.peak_target = t.ucs_mpa / (t.young_gpa * 1e3) * 1.2  # a damaged curve peaks later than UCS/E
         self._lab = None  # (strains, lab stresses MPa, lab peak stress MPa) where a lab curve is compared
         if curve is not None:
+            if not self.options.curve_tolerance > 0:
+                raise ValueError(f"FitOptions.curve_tolerance must be > 0; got {self.options.curve_tolerance!r}")
             m = ucs_metrics(curve.axial_strain, curve.axial_stress_mpa)
             self.peak_target = m["peak_strain"]
             k = curve.peak_index
@@ -481,8 +485,6 @@ class Fitter:
     @property
     def curve_judged(self) -> bool:
         """Whether a lab curve is judged (score, status, exit code) and fitted (the Gauss-Newton stage): one is given."""
-        if self._lab is not None and not self.options.curve_tolerance > 0:
-            raise ValueError(f"FitOptions.curve_tolerance must be > 0; got {self.options.curve_tolerance!r}")
         return self._lab is not None
 
     def curve_stress(self, curve: dict) -> np.ndarray:
@@ -1449,8 +1451,7 @@ class Fitter:
             curve_rows = self.curve_sensitivity(final.summary, perturbed, lower, names)
             rows_all = np.vstack([S, curve_rows])
             rows = rows + list(range(len(S), len(rows_all)))
-            c = self.curve_noise(final.summary)
-            noise = np.block([[noise, np.zeros((len(noise), len(c)))], [np.zeros((len(c), len(noise))), c]])
+            noise = block_diag(noise, self.curve_noise(final.summary))
         lap = sens.laplace(rows_all, rows, names, noise)
         judged = keys + (["curve"] if curve_rows is not None else [])
         for n in names:
@@ -1482,8 +1483,7 @@ class Fitter:
         (similarity)."""
         def log_points(s):
             v = np.asarray(s.get("curve_stress_mpa", np.full(len(CURVE_FRACTIONS), np.nan)), np.float64)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                return np.where(v > 0, np.log(np.where(v > 0, v, 1.0)), np.nan)
+            return np.log(np.where(v > 0, v, np.nan))  # a point not positive: NaN (its row left out)
 
         cols = []
         for n in names:
