@@ -4,6 +4,7 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
     python benchmarks/bench_recovery.py                  # 242 spheres (the tests' 10 mm x 20 mm), 8 seeds, ~10 min
     python benchmarks/bench_recovery.py --truth-seeds 100 --truth-k 16   # targets from 16 other seeds (the issue's)
     python benchmarks/bench_recovery.py --curve          # the truth's mean curve as the lab curve, with E, UCS, peak strain
+    python benchmarks/bench_recovery.py --curve --strain-measure platen   # the same on the platen travel
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
 
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
@@ -42,6 +43,8 @@ def main(argv=None):
     p.add_argument("--speed", type=float, default=0.4, help="platen speed at the config's modulus, m/s (default 0.4)")
     p.add_argument("--curve", action="store_true", help="the truth's mean curve as the lab curve, with E, UCS and peak strain")
     p.add_argument("--curve-tolerance", type=float, default=None, help="RMS misfit of the curve over its peak (default --tolerance)")
+    p.add_argument("--strain-measure", choices=("gauge", "platen"), default="gauge",
+                   help="[loading] strain_measure of the fit and of the truth's lab curve (default gauge, the config's)")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
@@ -54,7 +57,8 @@ def main(argv=None):
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
     sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
-    cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed}})
+    cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed},
+                                                          "loading": {"strain_measure": a.strain_measure}})
     truth = config_values(sp, cfg, strain_threshold=0.3)
     tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
     tol["peak_lateral_strain"] = 2 * a.tolerance
@@ -82,6 +86,7 @@ def main(argv=None):
     name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else
                                            f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
     name += "_curve" if a.curve else ""
+    name += "_platen" if a.strain_measure == "platen" else ""
     save_results(name, out, a.out)
     return 0
 
