@@ -5,6 +5,7 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
     python benchmarks/bench_recovery.py --truth-seeds 100 --truth-k 16   # targets from 16 other seeds (the issue's)
     python benchmarks/bench_recovery.py --curve          # the truth's mean curve as the lab curve, with E, UCS, peak strain
     python benchmarks/bench_recovery.py --curve --strain-measure platen   # the same on the platen travel
+    python benchmarks/bench_recovery.py --curve --strain-measure platen --start strain_threshold=1   # a start at the ratio
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
 
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
@@ -45,6 +46,9 @@ def main(argv=None):
     p.add_argument("--curve-tolerance", type=float, default=None, help="RMS misfit of the curve over its peak (default --tolerance)")
     p.add_argument("--strain-measure", choices=("gauge", "platen"), default="gauge",
                    help="[loading] strain_measure of the fit and of the truth's lab curve (default gauge, the config's)")
+    p.add_argument("--start", action="append", default=[], metavar="NAME=FACTOR",
+                   help="the start's factor on the truth for a fitted parameter, replacing the default's "
+                        f"(default {', '.join(f'{k}={v:g}' for k, v in START.items())}); repeatable")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
@@ -54,6 +58,15 @@ def main(argv=None):
     from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.recovery import config_values, recover
 
+    start = dict(START)
+    for item in a.start:
+        name, _, factor = item.partition("=")
+        if name not in START:
+            p.error(f"--start {item}: NAME is one of {', '.join(START)}")
+        try:
+            start[name] = float(factor)
+        except ValueError:
+            p.error(f"--start {item}: FACTOR must be a number, as in strain_threshold=2")
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
     sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
@@ -64,7 +77,7 @@ def main(argv=None):
     tol["peak_lateral_strain"] = 2 * a.tolerance
     machine = machine_info()
     with tempfile.TemporaryDirectory() as work:
-        out = recover(sp, cfg, truth, START, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
+        out = recover(sp, cfg, truth, start, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
                       iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
                       curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance)
@@ -87,6 +100,7 @@ def main(argv=None):
                                            f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
     name += "_curve" if a.curve else ""
     name += "_platen" if a.strain_measure == "platen" else ""
+    name += "".join(f"_start-{k}{v:g}" for k, v in start.items() if v != START[k])
     save_results(name, out, a.out)
     return 0
 

@@ -241,17 +241,25 @@ def test_shipped_default_specimen_is_the_default_packing():
 
 def test_sweep_member_agrees_with_the_single_run_in_float32(base):
     """Two roads in float32: a sweep member with the single run's own parameters against that run
-    (the batched, traced record vs the host loop): UCS, peak strain and E within 0.3 %."""
+    (the batched, traced record vs the host loop): UCS, peak strain and E within 0.3 %, or within twice the
+    round-off sensitivity of the figure where that is larger. The sensitivity is measured on the same road:
+    two more members with the platen speed one float32 ulp above and below (it enters every step's platen
+    position, so every step rounds differently). A hard-breakage run is chaotic once beams break, so two
+    roads that round differently can only agree to that."""
     from calibrate.sweep import Sweeper, run_members
 
     setup = base.setup
-    threshold = float(setup.config["beams"]["strain_threshold"])
+    speed = np.float32(setup.config["platens"]["speed"])
+    ulps = np.array([speed, np.nextafter(speed, np.float32(np.inf)), np.nextafter(speed, np.float32(0))], np.float64)
     # the member runs as far as the single run went (it stopped at softening), not to the strain limit
-    sweeper = Sweeper(setup, ["strain_threshold"], float(base.curve["axial_strain"][-1]), n_points=20)
-    res = run_members(sweeper, {"strain_threshold": np.array([threshold])}, np.arange(1), 1)
-    assert res.status[0] == 0, res.messages[0]
+    sweeper = Sweeper(setup, ["platen_speed"], float(base.curve["axial_strain"][-1]), n_points=20)
+    res = run_members(sweeper, {"platen_speed": ulps}, np.arange(3), 3)
+    assert np.all(res.status == 0), res.messages
     for key in ("ucs_mpa", "peak_strain", "young_gpa"):
-        assert res.metrics[key][0] == pytest.approx(base.summary[key], rel=3e-3), key
+        member = res.metrics[key]
+        roundoff = float(np.max(np.abs(member[1:] / member[0] - 1.0)))
+        assert roundoff < 0.05, (key, roundoff)  # one ulp moves a figure by less than 5 %: the comparison means something
+        assert member[0] == pytest.approx(base.summary[key], rel=max(3e-3, 2 * roundoff)), (key, roundoff)
 
 
 def test_a_candidates_critical_steps_follow_its_time_step(base):
