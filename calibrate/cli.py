@@ -40,13 +40,22 @@ def targets_arg(text: str):
     return tg.read_targets(text)
 
 
-def _cmd_fit(args) -> int:
-    from bpmjax.scenes.ucs import load_config
+def fit_config(args):
+    """The UCS config a fit simulates: ``--config`` (default the shipped one), its ``[loading] strain_measure`` replaced
+    by ``--strain-measure`` where given."""
+    from bpmjax.scenes.ucs import load_config, replace_config
 
+    cfg = load_config(args.config or DEFAULT_CONFIG)
+    if args.strain_measure is not None:
+        cfg = replace_config(cfg, {"loading": {"strain_measure": args.strain_measure}})
+    return cfg
+
+
+def _cmd_fit(args) -> int:
     from . import targets as tg
     from .fit import FitOptions, Fitter
 
-    cfg = load_config(args.config or DEFAULT_CONFIG)
+    cfg = fit_config(args)
     curves = [tg.read_lab_curve(c) for c in args.curve or ()]
     joint = None
     if len(curves) > 1:  # one rock, several specimens: fitted jointly (their mean curve; their scatter as spread)
@@ -76,7 +85,8 @@ def _cmd_fit(args) -> int:
                       tension_runs=args.tension_runs, uncertainty=not args.no_uncertainty, method=args.method,
                       feature_runs=args.feature_runs, curve_tolerance=args.curve_tolerance)
     print(f"fitting {', '.join(fit)} on {specimen.n_spheres} spheres to: "
-          + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items()))
+          + ", ".join(f"{k} = {v:g}" for k, v in targets.values().items())
+          + f" (axial strain: {cfg['loading']['strain_measure']})")
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
     summary, params, _ = fitter.run(args.out, resume=args.resume, progress=not args.quiet, overwrite=args.overwrite)
     n_seeds = len(summary["seeds"])
@@ -223,6 +233,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
+    f.add_argument("--strain-measure", choices=("gauge", "platen"), default=None,
+                   help="which axial strain the lab's curve and figures (E, nu, peak strain) were measured on: gauge "
+                        "(strain gauges or an extensometer on the specimen's central half) or platen (the platens' "
+                        "travel over the height: an LVDT between the platens, or the actuator); the simulated test is "
+                        "read on the same. Default: the config's [loading] strain_measure (gauge in the shipped one). "
+                        "Measured on a small specimen: the beams that break before the peak sit in the end layers, so "
+                        "only the platen curve bends before the peak (docs/calibration.md, Recovery)")
     f.add_argument("--fit", type=_fit_names, default="youngs_modulus,strain_threshold,angle_threshold,diameter_ratio",
                    help="comma-separated parameters to fit (youngs_modulus, strain_threshold, angle_threshold, "
                    "diameter_ratio, weibull_modulus)")

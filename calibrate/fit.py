@@ -399,6 +399,7 @@ class Fitter:
         if self.peak_target is None and t.ucs_mpa and t.young_gpa:
             self.peak_target = t.ucs_mpa / (t.young_gpa * 1e3) * 1.2  # a damaged curve peaks later than UCS/E
         self._lab = None  # (strains, lab stresses MPa, lab peak stress MPa) where a lab curve is compared
+        self._lab_sd = None
         if curve is not None:
             if not self.options.curve_tolerance > 0:
                 raise ValueError(f"FitOptions.curve_tolerance must be > 0; got {self.options.curve_tolerance!r}")
@@ -408,6 +409,9 @@ class Fitter:
             grid = float(curve.axial_strain[k]) * np.asarray(CURVE_FRACTIONS)
             self._lab = (grid, np.interp(grid, curve.axial_strain[:k + 1], curve.axial_stress_mpa[:k + 1]),
                          float(curve.axial_stress_mpa[k]))
+            # the lab scatter of the grid's points, as a relative sd (several specimens' curves: ``joint_curves``)
+            self._lab_sd = (None if curve.stress_sd_mpa is None else
+                            np.interp(grid, curve.axial_strain[:k + 1], curve.stress_sd_mpa[:k + 1]) / self._lab[1])
         if self.peak_target is None:
             raise TargetError("the targets need a peak strain, or both E and UCS, or a curve")
         self.soft_young, self.young_key = YOUNG_KEYS[t.young_kind]  # the E compared with the target
@@ -1499,14 +1503,16 @@ class Fitter:
         """Covariance of the log mean stress at the lab grid's strains: the seeds' covariance / K, shrunk halfway to its
         diagonal (nine points from K seeds is singular for K <= 9); with one seed, or a point not positive, each
         point's variance is the curve's tolerance squared x the points (the curve counting as one target, as in the
-        Gauss-Newton residuals)."""
+        Gauss-Newton residuals).  Plus the lab scatter of each point where the curve has one (several specimens,
+        ``joint_curves``): (sd / stress)^2 on the diagonal, as the summary targets add theirs (``noise``)."""
         per = np.asarray(summary.get("seed_curve_stress_mpa", []), np.float64)
         tol = np.eye(len(CURVE_FRACTIONS)) * self.options.curve_tolerance ** 2 * len(CURVE_FRACTIONS)
+        lab = 0.0 if self._lab_sd is None else np.diag(self._lab_sd ** 2)
         if per.ndim != 2 or per.shape[0] < 2 or not np.all(per > 0):
-            return tol
+            return tol + lab
         cov = np.cov(np.log(per), rowvar=False, ddof=1) / per.shape[0]
         cov = 0.5 * (cov + np.diag(np.diag(cov)))
-        return cov if np.all(np.diag(cov) > 0) else tol
+        return (cov if np.all(np.diag(cov) > 0) else tol) + lab
 
     def _report(self, out_dir, final, state: FitState, wall, uncertainty: dict | None = None):
 
@@ -1618,6 +1624,9 @@ class Fitter:
         params["youngs_modulus"]["fitted"] = "youngs_modulus" in self.options.fit
         if uncertainty is not None:
             summary["sensitivity"] = uncertainty
+            lab_scatter = bool(self.targets.spread) or self._lab_sd is not None
+            noise_basis = ("its noise: the seeds' and the lab scatter given" if lab_scatter else
+                           "its noise: the seeds' alone, no lab scatter given (no spread, one curve): a lower bound")
             for n in uncertainty["parameters"]:
                 sd = uncertainty["sigma_log"][n]
                 params[n]["identifiable"] = uncertainty["identifiable"][n]
@@ -1631,7 +1640,7 @@ class Fitter:
                     params[n]["sigma_note"] = ("local (Laplace at the returned point): it cannot see another set of "
                                                "parameters that meets the targets as well; UCS figures alone were met "
                                                "within 3 % with the strain threshold 10x off (docs/calibration.md, "
-                                               "Recovery)")
+                                               "Recovery); " + noise_basis)
                 if not uncertainty["identifiable"][n]:
                     params[n]["fitted"] = (f"not identifiable: the targets {', '.join(uncertainty['targets'])} do not "
                                            f"determine it (see summary.json sensitivity.unidentified)")

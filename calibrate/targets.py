@@ -111,6 +111,8 @@ class LabCurve:
     lateral_strain: fraction, extension negative, or None.
     source: where it came from (the CSV path).
     warnings: things that are allowed but worth saying (e.g. the curve stops before its peak).
+    stress_sd_mpa: the lab scatter of the stress at each strain, MPa (the mean curve of several specimens,
+        ``joint_curves``: their standard deviation), or None.
     """
 
     axial_strain: np.ndarray
@@ -118,6 +120,7 @@ class LabCurve:
     lateral_strain: np.ndarray | None = None
     source: str = ""
     warnings: tuple[str, ...] = ()
+    stress_sd_mpa: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.axial_strain)
@@ -790,7 +793,8 @@ def joint_curves(curves, *, young_kind: str = "tangent", tolerance: float = DEFA
     strain, and nu where every curve has lateral strain), with ``spread`` = their standard deviation over the
     curves (ddof 1): the lab scatter the fit's Laplace covariance adds to the seed covariance.  The mean curve is
     the mean stress (and lateral strain) of the curves resampled on ``n`` strains from 0 to the smallest last
-    strain of them, for the fit's curve term and plot."""
+    strain of them, for the fit's curve term and plot; its ``stress_sd_mpa`` is the curves' standard deviation
+    (ddof 1) at each of those strains, the lab scatter of the curve's points in the same covariance."""
     curves = list(curves)
     if len(curves) < 2:
         raise TargetError(f"joint_curves: give at least two curves (got {len(curves)}); one curve is fitted as itself")
@@ -808,9 +812,10 @@ def joint_curves(curves, *, young_kind: str = "tangent", tolerance: float = DEFA
     if all(r.lateral_strain is not None for r in res):
         lateral = np.mean([r.lateral_strain for r in res], axis=0)
     names = ", ".join(c.source or f"curve {i + 1}" for i, c in enumerate(curves))
-    mean = LabCurve(axial_strain=grid, axial_stress_mpa=np.mean([r.axial_stress_mpa for r in res], axis=0),
-                    lateral_strain=lateral, source=f"mean of {len(curves)} curves ({names})",
-                    warnings=tuple(w for t in each for w in t.warnings))
+    stress = np.array([r.axial_stress_mpa for r in res])
+    mean = LabCurve(axial_strain=grid, axial_stress_mpa=np.mean(stress, axis=0), lateral_strain=lateral,
+                    source=f"mean of {len(curves)} curves ({names})", warnings=tuple(w for t in each for w in t.warnings),
+                    stress_sd_mpa=np.std(stress, axis=0, ddof=1))
     targets = SummaryTargets(**values, weight=dict.fromkeys(values, weight), tolerance=dict.fromkeys(values, tolerance),
                              spread=spread, young_kind=young_kind, warnings=mean.warnings,
                              source=f"means over {len(curves)} curves ({names}); spread: their sd (ddof 1)")

@@ -755,7 +755,8 @@ def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, 
 def test_the_curve_points_noise_is_the_seeds_covariance_made_invertible(specimen):
     """The lab curve's rows in the Laplace covariance: from K = 8 seeds' points (9 points: a singular sample
     covariance) the noise is that covariance / K shrunk halfway to its diagonal, invertible, its diagonal the seeds'
-    variance / K; with one seed, each point's variance is the tolerance squared x the points."""
+    variance / K; with one seed, each point's variance is the tolerance squared x the points; a curve with lab
+    scatter adds each point's (sd / stress)^2."""
     from calibrate.targets import LabCurve
 
     eps = np.linspace(1e-4, 3e-3, 40)
@@ -768,6 +769,11 @@ def test_the_curve_points_noise_is_the_seeds_covariance_made_invertible(specimen
     np.testing.assert_allclose(np.diag(noise), np.diag(sample), rtol=1e-12)
     np.testing.assert_allclose(noise - np.diag(np.diag(noise)), 0.5 * (sample - np.diag(np.diag(sample))), rtol=1e-12)
     np.testing.assert_allclose(f.curve_noise({"seed_curve_stress_mpa": per[:1].tolist()}), np.eye(9) * 0.005**2 * 9)
+    # several specimens' mean curve: each point's lab scatter (its relative sd squared) joins the diagonal
+    lab = 1e5 * eps * (1.0 - eps / 6e-3)
+    g = _curve_shape_fitter(specimen, LabCurve(axial_strain=eps, axial_stress_mpa=lab, stress_sd_mpa=0.1 * lab))
+    np.testing.assert_allclose(g.curve_noise({"seed_curve_stress_mpa": per.tolist()}), noise + np.eye(9) * 0.1**2,
+                               rtol=1e-12, atol=1e-18)
 
 
 @pytest.mark.slow  # ~6 min on 2 cores (about 30 eight-seed checks); benchmarks/bench_recovery.py measures the rest

@@ -571,7 +571,7 @@ def test_the_targets_option_reads_a_string_or_a_file(tmp_path):
 def test_joint_curves_give_the_means_their_scatter_and_the_mean_curve():
     """Two specimens: the synthetic curve (E 50 GPa, UCS 200 MPa, nu 0.22) and the same at 1.2x the stress with
     nu 0.26: targets are the means (55 GPa, 220 MPa, 0.24, peak strain 0.004), spread their sd over the two (ddof 1:
-    |a - b| / sqrt 2), and the mean curve 1.1x the first on the shared strains."""
+    |a - b| / sqrt 2), and the mean curve 1.1x the first on the shared strains, its stress sd 0.2 / sqrt 2 x the first."""
     from calibrate.targets import joint_curves
 
     eps, sig, lat = synthetic()
@@ -587,6 +587,7 @@ def test_joint_curves_give_the_means_their_scatter_and_the_mean_curve():
     assert t.spread["poisson"] == pytest.approx((0.26 - NU0) / np.sqrt(2.0), rel=1e-12)
     assert t.spread["peak_strain"] == pytest.approx(0.0, abs=1e-15)
     np.testing.assert_allclose(mean.axial_stress_mpa, 1.1 * np.interp(mean.axial_strain, eps, sig), rtol=1e-12)
+    np.testing.assert_allclose(mean.stress_sd_mpa, 0.2 / np.sqrt(2.0) * np.interp(mean.axial_strain, eps, sig), rtol=1e-12)
     np.testing.assert_allclose(mean.lateral_strain, -0.5 * (NU0 + 0.26) * mean.axial_strain, rtol=1e-12, atol=1e-18)
     assert mean.axial_strain[0] == 0.0 and mean.axial_strain[-1] == pytest.approx(eps[-1])
     assert "a.csv" in mean.source and "b.csv" in mean.source
@@ -603,6 +604,18 @@ def test_the_fit_command_takes_several_curves():
     args = build_parser().parse_args(["fit", "--curve", "a.csv", "--curve", "b.csv", "--out", "x"])
     assert args.curve == ["a.csv", "b.csv"]
     assert "jointly" in build_parser()._subparsers._group_actions[0].choices["fit"].format_help()
+
+
+def test_the_fit_command_reads_the_strain_measure_the_lab_used():
+    """--strain-measure replaces the config's [loading] strain_measure (the fit's E, nu, peak strain and curve are read
+    on it); without it the config's own (gauge in the shipped one) stays; another word is refused."""
+    from calibrate.cli import build_parser, fit_config
+
+    parse = build_parser().parse_args
+    assert fit_config(parse(["fit", "--strain-measure", "platen", "--out", "x"]))["loading"]["strain_measure"] == "platen"
+    assert fit_config(parse(["fit", "--out", "x"]))["loading"]["strain_measure"] == "gauge"
+    with pytest.raises(SystemExit):
+        parse(["fit", "--strain-measure", "lvdt", "--out", "x"])
 
 
 def test_the_lateral_strain_at_the_peak_is_extension_negative():
