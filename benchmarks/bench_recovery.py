@@ -6,6 +6,7 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
     python benchmarks/bench_recovery.py --curve          # the truth's mean curve as the lab curve, with E, UCS, peak strain
     python benchmarks/bench_recovery.py --curve --strain-measure platen   # the same on the platen travel
     python benchmarks/bench_recovery.py --curve --strain-measure platen --start strain_threshold=1   # a start at the ratio
+    python benchmarks/bench_recovery.py --curve --strain-measure platen --specimen default   # 412 spheres, ~25 min
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
 
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
@@ -49,12 +50,15 @@ def main(argv=None):
     p.add_argument("--start", action="append", default=[], metavar="NAME=FACTOR",
                    help="the start's factor on the truth for a fitted parameter, replacing the default's "
                         f"(default {', '.join(f'{k}={v:g}' for k, v in START.items())}); repeatable")
+    p.add_argument("--specimen", choices=("small", "default"), default="small",
+                   help="small: the tests' 242 spheres, 10 mm x 20 mm (default); default: the calibration's default "
+                        "specimen (the shipped config's [specimen], 412 spheres, 12 mm x 24 mm)")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
 
     from bpmjax.packing.specimen import pack
-    from bpmjax.scenes.ucs import load_config, replace_config
+    from bpmjax.scenes.ucs import load_config, load_specimen, replace_config
     from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.recovery import config_values, recover
 
@@ -69,9 +73,13 @@ def main(argv=None):
             p.error(f"--start {item}: FACTOR must be a number, as in strain_threshold=2")
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
-    sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2, refill=False)
     cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed},
                                                           "loading": {"strain_measure": a.strain_measure}})
+    if a.specimen == "small":
+        sp = pack("cylinder", diameter=0.010, height=0.020, r_min=0.8e-3, r_max=1.1e-3, seed=3, gap_tolerance=0.2,
+                  refill=False)
+    else:
+        sp = load_specimen(cfg)
     truth = config_values(sp, cfg, strain_threshold=0.3)
     tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
     tol["peak_lateral_strain"] = 2 * a.tolerance
@@ -100,6 +108,7 @@ def main(argv=None):
                                            f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
     name += "_curve" if a.curve else ""
     name += "_platen" if a.strain_measure == "platen" else ""
+    name += "_default-specimen" if a.specimen == "default" else ""
     name += "".join(f"_start-{k}{v:g}" for k, v in start.items() if v != START[k])
     save_results(name, out, a.out)
     return 0

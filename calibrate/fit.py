@@ -1626,7 +1626,8 @@ class Fitter:
             summary["sensitivity"] = uncertainty
             lab_scatter = bool(self.targets.spread) or self._lab_sd is not None
             noise_basis = ("its noise: the seeds' and the lab scatter given" if lab_scatter else
-                           "its noise: the seeds' alone, no lab scatter given (no spread, one curve): a lower bound")
+                           "its noise: the seeds' alone, no lab scatter given (no target's spread, not several curves): "
+                           "a lower bound")
             for n in uncertainty["parameters"]:
                 sd = uncertainty["sigma_log"][n]
                 params[n]["identifiable"] = uncertainty["identifiable"][n]

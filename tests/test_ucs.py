@@ -249,7 +249,7 @@ def test_sweep_member_agrees_with_the_single_run_in_float32(base):
     from calibrate.sweep import Sweeper, run_members
 
     setup = base.setup
-    speed = np.float32(setup.config["platens"]["speed"])
+    speed = np.float32(setup.config["platens"]["speed"])  # the model is float32: the speed as it rounds there
     ulps = np.array([speed, np.nextafter(speed, np.float32(np.inf)), np.nextafter(speed, np.float32(0))], np.float64)
     # the member runs as far as the single run went (it stopped at softening), not to the strain limit
     sweeper = Sweeper(setup, ["platen_speed"], float(base.curve["axial_strain"][-1]), n_points=20)
