@@ -676,8 +676,9 @@ class Fitter:
         checks = [*state.checks, check]
         return state._replace(checks=checks, converged=best_check(checks)["within"])
 
-    def _by_similarity(self, state: FitState, summary: dict, source: str, young_t: float):
-        """The point E_b x young_t / E of a hard run ``summary`` at ``state.values``, added as an unverified check
+    def _by_similarity(self, state: FitState, summary: dict, source: str, young_t: float, values: dict | None = None):
+        """The point E_b x young_t / E of a hard run ``summary`` at ``values`` (default ``state.values``: the run's
+        parameters, which the Gauss-Newton stage's checks are not), added as an unverified check
         (similarity, exact: every stress scales with E_b, the run takes the same steps and stays as quasi-static;
         the final check runs it before it can be returned): (next state, the factor, its check), or
         (state, 1.0, None) when E is met already or not defined."""
@@ -685,7 +686,8 @@ class Fitter:
         if not (young_t is not None and math.isfinite(young) and young > 0) or abs(young_t / young - 1.0) <= 1e-6:
             return state, 1.0, None
         fix = young_t / young
-        values = dict(state.values, youngs_modulus=state.values["youngs_modulus"] * fix)
+        run = state.values if values is None else values
+        values = dict(run, youngs_modulus=run["youngs_modulus"] * fix)
         predicted = dict(summary)
         for k in SIMILAR_STRESSES:
             if k in summary:
@@ -989,7 +991,7 @@ class Fitter:
             nonlocal state, used
             state, res = self._hard(state, values, label, quasi_static=quasi_static)
             used += 1
-            state, _, _ = self._by_similarity(state, res.summary, label, young_t)
+            state, _, _ = self._by_similarity(state, res.summary, label, young_t, values)
             return residuals(res.summary)
 
         def cost(r):
@@ -1048,11 +1050,27 @@ class Fitter:
                 v[n] = float(np.clip(centre[n] * math.exp(d), *BOUNDS.get(n, (0.0, math.inf))))
             dx = np.array([math.log(v[n] / centre[n]) for n in names])
             label = f"Gauss-Newton {it}"
+            speed = state.speed_factor
             r1, e1 = check(v, label, True)
             self.log(f"{label}: step " + ", ".join(f"{n} x{math.exp(d):.3f}" for n, d in zip(names, dx)))
             say(label, r1)
+            if state.speed_factor != speed:
+                # the platens were slowed for this check (it, or the Jacobian's last check, was not quasi-static): the
+                # centre's residuals and the Jacobian belong to the old speed, and comparing across speeds compares
+                # the dynamic offsets (measured on 412 spheres: every step refused, the damping growing until the
+                # steps vanished).  The centre is checked again at the new speed and the Jacobian measured afresh.
+                self.log(f"{label}: the platens were slowed to x{state.speed_factor:.3g} of the config's speed: the "
+                         f"centre is checked again at that speed and the Jacobian measured afresh")
+                if used + 1 > budget:
+                    break
+                slowed = state.speed_factor
+                r0, e0 = check(centre, f"{label}: the centre again", True)
+                say(f"{label}: the centre again", r0)
+                J, fresh = None, False
+                if state.speed_factor != slowed:  # slowed once more: the step's run belongs to the speed before
+                    continue
             if cost(r1) < cost(r0):
-                if dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken (E_b's column is exact)
+                if J is not None and dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken (E_b's column exact)
                     J = J + np.outer((r1 - r0) - J @ dx, dx) / (dx @ dx)
                     if young_t is not None:
                         J[:, 0] = e1

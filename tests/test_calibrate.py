@@ -689,6 +689,52 @@ def test_gauss_newton_recovers_the_strength_parameters_of_power_laws(specimen, t
     assert f.calls <= 4 + 2 + 6 + 4  # scaling (two passes), one Jacobian of three thresholds, a few steps
 
 
+class _PowerLawsSlowed(_PowerLaws):
+    """The power laws with a quasi-static error that grows as the Weibull modulus falls (0.2 x speed factor x km^-4)
+    and a dynamic offset in every stress (x (1 + qs)): a Gauss-Newton step towards the truth (m falling) fails the
+    quasi-static test at the speed the scalings chose, and the platens are slowed in the middle of the stage."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        qs = 0.2 * speed_factor * (values["weibull_modulus"] / fitter.m0) ** -4.0
+        s = self.summary
+        s.update(quasi_static_error=qs, quasi_static=qs <= 0.05, ucs_mpa=s["ucs_mpa"] * (1.0 + qs),
+                 crack_initiation_mpa=s["crack_initiation_mpa"] * (1.0 + qs))
+
+
+def test_gauss_newton_compares_checks_at_one_platen_speed(specimen, tmp_path):
+    """When a check inside the Gauss-Newton stage has to be run with slower platens, the centre it is compared with is
+    checked again at the new speed (and the Jacobian measured afresh): every step is judged against a centre run at
+    its own speed, so the stage does not compare dynamic offsets (on 412 spheres it stalled so: every step refused,
+    the damping growing until the steps vanished).  The offset at the end's speed, at most 0.05, is inside the
+    tolerance of the UCS it biases, so the fit still meets every target."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, peak_strain=3e-3, crack_initiation_ratio=0.6,
+                             peak_lateral_strain=-1.2e-3, tolerance={"young_gpa": 0.005, "ucs_mpa": 0.06,
+                                                                     "peak_strain": 0.005, "crack_initiation_ratio": 0.005,
+                                                                     "peak_lateral_strain": 0.005})
+    lines = []
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_PowerLawsSlowed)
+    f.log = lines.append
+    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+    f.options.iterations, f.options.feature_runs = 12, 40
+    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    truth = dict(f.values)
+    f.values = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
+                    weibull_modulus=1.5 * truth["weibull_modulus"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    again = [c for c in summary["checks"] if c["source"].endswith("the centre again")]
+    assert again, "the platens were never slowed inside the stage: the stand-in does not test what it is for"
+    assert any("checked again at that speed" in line for line in lines)
+    # each re-check is the centre's values at the speed the step before it had to take
+    steps = {c["source"]: c for c in summary["checks"]}
+    for c in again:
+        step = steps[c["source"][:-len(": the centre again")]]
+        assert c["speed_factor"] == step["speed_factor"] and c["values"] != step["values"]
+    # the fit meets every target at the slowed speed, and the point it returns was checked there
+    assert summary["converged"], summary["status"]
+    assert steps[summary["best_check"]]["speed_factor"] == again[-1]["speed_factor"]
+
+
 class _CurveShape(_StandIn):
     """A stand-in whose peak strain also moves with the strain threshold (x kε^0.5) and whose curve's shape only the
     Weibull modulus sets: σ = UCS (1 - (1 - ε/ε_p)^n), n = 2 km, to the peak, then a linear drop.  E, UCS and peak
@@ -719,7 +765,7 @@ def _curve_shape_fitter(specimen, curve=None):
 def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, tmp_path):
     """A lab curve (the stand-in at the truth) among the Gauss-Newton residuals: from E_b x 1.3, the strain threshold
     x 2 and the Weibull modulus x 1.5 the fit meets E, UCS, peak strain and the curve, and comes back to the truth
-    (1 %), the Weibull modulus included, and the Laplace covariance (the curve's rows in it) calls m identifiable; with
+    (1 %, or 3 sd of its own Laplace covariance), the Weibull modulus included, and the Laplace covariance (the curve's rows in it) calls m identifiable; with
     the same summary targets and no curve it does not come back and is reported not identifiable."""
     from calibrate.targets import LabCurve
 
@@ -739,8 +785,10 @@ def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, 
     assert summary["converged"], summary["status"]
     assert summary["curve"]["status"] == "within tolerance" and summary["curve"]["rms_misfit_fraction"] <= 0.005
     assert summary["curve"]["simulated_stress_mpa"] == pytest.approx(final.summary["curve_stress_mpa"])
+    # back to the truth within what the tolerances leave: 1 %, or three of the Laplace sd the fit reports (the stage
+    # stops at the first point that meets every tolerance; the curve's 0.5 % leaves m +-1.5 %)
     for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus"):
-        assert params[k]["value"] == pytest.approx(truth[k], rel=0.01), k
+        assert abs(params[k]["value"] / truth[k] - 1.0) <= max(0.01, 3.0 * params[k]["sigma_relative"]), k
     assert calls <= 30 + 6  # the fit, then the sensitivity's two checks per threshold
     assert params["weibull_modulus"]["identifiable"] and summary["sensitivity"]["targets"][-1] == "curve"
     assert np.asarray(summary["sensitivity"]["curve_rows"]["matrix"]).shape == (9, 4)
