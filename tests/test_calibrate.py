@@ -667,19 +667,34 @@ class _PowerLaws(_StandIn):
                             peak_lateral_strain=-1.2e-3 * ke ** -0.02 * kt ** 0.87 * km ** 0.28)
 
 
+#: the Gauss-Newton tests' start: E_b x 1.3, the strain threshold x 2 (the threshold ratio off by 2), the Weibull modulus x 1.5
+START_FACTORS = {"youngs_modulus": 1.3, "strain_threshold": 2.0, "weibull_modulus": 1.5}
+
+
+def _strength_fitter(specimen, targets, stand_in, iterations, feature_runs, **opts):
+    """A stand-in fitter of E_b, both thresholds and the Weibull modulus (the Gauss-Newton stage), its truth its
+    starting values (kept as ``f.e_th0``, ``f.m0`` for the stand-ins' power laws)."""
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=stand_in, **opts)
+    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
+    f.options.iterations, f.options.feature_runs = iterations, feature_runs
+    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    return f
+
+
+def _started(truth: dict) -> dict:
+    """``truth`` moved to the Gauss-Newton tests' start (START_FACTORS)."""
+    return {k: v * START_FACTORS.get(k, 1.0) for k, v in truth.items()}
+
+
 def test_gauss_newton_recovers_the_strength_parameters_of_power_laws(specimen, tmp_path):
     """The Gauss-Newton stage (summary targets) on closed-form figures: from E_b x 1.3, the strain threshold x 2 and
     the Weibull modulus x 1.5 it comes back to the truth (1 %), meets every target, and returns a checked point."""
     targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, peak_strain=3e-3, crack_initiation_ratio=0.6,
                              peak_lateral_strain=-1.2e-3, tolerance={k: 0.005 for k in (
                                  "young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "peak_lateral_strain")})
-    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_PowerLaws)
-    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
-    f.options.iterations, f.options.feature_runs = 8, 30
-    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    f = _strength_fitter(specimen, targets, _PowerLaws, iterations=8, feature_runs=30)
     truth = dict(f.values)
-    f.values = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
-                    weibull_modulus=1.5 * truth["weibull_modulus"])
+    f.values = _started(truth)
     assert f.stage3() == "gauss-newton"
     summary, params, _ = f.run(str(tmp_path), progress=False)
     assert summary["converged"], summary["status"]
@@ -713,14 +728,9 @@ def test_gauss_newton_compares_checks_at_one_platen_speed(specimen, tmp_path):
                                                                      "peak_strain": 0.005, "crack_initiation_ratio": 0.005,
                                                                      "peak_lateral_strain": 0.005})
     lines = []
-    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_PowerLawsSlowed)
+    f = _strength_fitter(specimen, targets, _PowerLawsSlowed, iterations=12, feature_runs=40)
     f.log = lines.append
-    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
-    f.options.iterations, f.options.feature_runs = 12, 40
-    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
-    truth = dict(f.values)
-    f.values = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
-                    weibull_modulus=1.5 * truth["weibull_modulus"])
+    f.values = _started(f.values)
     summary, params, _ = f.run(str(tmp_path), progress=False)
     again = [c for c in summary["checks"] if c["source"].endswith("the centre again")]
     assert again, "the platens were never slowed inside the stage: the stand-in does not test what it is for"
@@ -755,10 +765,9 @@ class _CurveShape(_StandIn):
 def _curve_shape_fitter(specimen, curve=None):
     targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, peak_strain=3e-3,
                              tolerance={k: 0.005 for k in ("young_gpa", "ucs_mpa", "peak_strain")})
-    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_CurveShape, curve=curve, curve_tolerance=0.005)
-    f.options.fit = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
-    f.options.iterations, f.options.feature_runs, f.options.uncertainty = 10, 30, True
-    f.e_th0, f.m0 = f.values["strain_threshold"], f.values["weibull_modulus"]
+    f = _strength_fitter(specimen, targets, _CurveShape, iterations=10, feature_runs=30, curve=curve,
+                         curve_tolerance=0.005)
+    f.options.uncertainty = True
     return f
 
 
@@ -773,8 +782,7 @@ def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, 
     truth = dict(probe.values)
     lab = probe.simulate_hard(truth).curve
     curve = LabCurve(axial_strain=lab["axial_strain"][1:], axial_stress_mpa=lab["axial_stress_MPa"][1:])
-    start = dict(truth, youngs_modulus=1.3 * truth["youngs_modulus"], strain_threshold=2.0 * truth["strain_threshold"],
-                 weibull_modulus=1.5 * truth["weibull_modulus"])
+    start = _started(truth)
     got = {}
     for name, c in (("curve", curve), ("summary", None)):
         f = _curve_shape_fitter(specimen, c)
@@ -835,7 +843,7 @@ def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tm
     from calibrate.recovery import config_values, recover
 
     truth = config_values(medium, FIT, strain_threshold=0.3)
-    out = recover(medium, FIT, truth, {"strain_threshold": 2.0, "weibull_modulus": 1.5, "youngs_modulus": 1.3},
+    out = recover(medium, FIT, truth, START_FACTORS,
                   seeds=8, truth_seeds=range(8), out_dir=str(tmp_path), log=lambda *a: None,
                   tolerance={"peak_lateral_strain": 0.06})
     assert out["converged"], out["status"]
