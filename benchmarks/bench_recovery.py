@@ -42,7 +42,10 @@ def main(argv=None):
     p.add_argument("--truth-k", type=int, default=None, help="seeds of the truth's ensemble (default: --seeds)")
     p.add_argument("--tolerance", type=float, default=0.01, help="relative tolerance of the targets (default 0.01)")
     p.add_argument("--feature-runs", type=int, default=24, help="Gauss-Newton checks at most (default 24)")
-    p.add_argument("--speed", type=float, default=0.4, help="platen speed at the config's modulus, m/s (default 0.4)")
+    p.add_argument("--speed", type=float, default=0.1,
+                   help="platen speed at the config's modulus, m/s (default 0.1: the truth's 8 seeds on 242 spheres differ by "
+                        "0.9 %% between the platens before the peak; at the config's 0.4 by 8.5 %%, above the 5 %% of the "
+                        "quasi-static check, and the truth must be quasi-static)")
     p.add_argument("--curve", action="store_true", help="the truth's mean curve as the lab curve, with E, UCS and peak strain")
     p.add_argument("--curve-tolerance", type=float, default=None, help="RMS misfit of the curve over its peak (default --tolerance)")
     p.add_argument("--strain-measure", choices=("gauge", "platen"), default="gauge",
@@ -53,6 +56,9 @@ def main(argv=None):
     p.add_argument("--specimen", choices=("small", "default"), default="small",
                    help="small: the tests' 242 spheres, 10 mm x 20 mm (default); default: the calibration's default "
                         "specimen (the shipped config's [specimen], 412 spheres, 12 mm x 24 mm)")
+    p.add_argument("--targets", default=None, metavar="KEY,KEY",
+                   help="the summary targets, comma-separated (default young_gpa,ucs_mpa,peak_strain,peak_lateral_strain,"
+                        "crack_initiation_ratio; with --curve young_gpa,ucs_mpa,peak_strain)")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
@@ -60,7 +66,7 @@ def main(argv=None):
     from bpmjax.packing.specimen import pack
     from bpmjax.scenes.ucs import load_config, load_specimen, replace_config
     from calibrate.defaults import DEFAULT_CONFIG
-    from calibrate.recovery import config_values, recover
+    from calibrate.recovery import CURVE_KEYS, KEYS, config_values, recover
 
     start = dict(START)
     for item in a.start:
@@ -71,6 +77,9 @@ def main(argv=None):
             start[name] = float(factor)
         except ValueError:
             p.error(f"--start {item}: FACTOR must be a number, as in strain_threshold=2")
+    keys = tuple(k.strip() for k in a.targets.split(",")) if a.targets else None
+    if keys and set(keys) - set(KEYS):
+        p.error(f"--targets {a.targets}: each KEY is one of {', '.join(KEYS)}")
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
     cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed},
@@ -88,7 +97,7 @@ def main(argv=None):
         out = recover(sp, cfg, truth, start, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
                       iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
-                      curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance)
+                      curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance, keys=keys)
     out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
     for k, e in out["parameter_error"].items():
         ident = out.get("identifiable", {}).get(k)
@@ -109,6 +118,8 @@ def main(argv=None):
     name += "_curve" if a.curve else ""
     name += "_platen" if a.strain_measure == "platen" else ""
     name += "_default-specimen" if a.specimen == "default" else ""
+    if keys and tuple(keys) != (CURVE_KEYS if a.curve else KEYS):
+        name += "_targets-" + "-".join(keys)
     name += "".join(f"_start-{k}{v:g}" for k, v in start.items() if v != START[k])
     save_results(name, out, a.out)
     return 0

@@ -74,6 +74,8 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
     """(SummaryTargets, the ensemble's result) of ``synthetic_targets``."""
     res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run()
     s = res.summary
+    if not s["quasi_static"]:  # a truth with a dynamic offset in its figures: the fit, once it slows, cannot meet them
+        raise ValueError(f"the truth's ensemble is {s['status']} (issue #14 item 0: every truth run is quasi-static)")
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:
@@ -86,19 +88,21 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
 def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 8, truth_seeds=range(100, 116),
             tolerance: dict | None = None, feature_runs: int = 24, iterations: int = 12, out_dir: str, log=print,
             threads=None, uncertainty: bool = False, curve: bool = False,
-            curve_tolerance: float = 0.05) -> dict:
+            curve_tolerance: float = 0.05, keys=None) -> dict:
     """Fit the synthetic targets of ``truth`` from ``truth`` x ``start_factors`` ({name: factor}) and report:
     {"truth", "start", "fitted", "parameter_error" {name: relative}, "metrics" (the fit's summary entries),
     "status", "converged", "checks", "member_runs", "forward_equivalents", "wall_seconds", "targets", and with
     ``uncertainty`` "identifiable" / "sigma_relative" {name: ...} from the fit's Laplace covariance}.  ``curve``: the
     truth's mean curve is the lab curve too, and the summary targets are CURVE_KEYS (the report adds "curve", the
-    fit's curve entry)."""
+    fit's curve entry).  ``keys``: the summary targets, replacing KEYS or CURVE_KEYS (with ``curve``, the figures a lab
+    test gives beside its curve: CURVE_KEYS plus the crack initiation ratio and the lateral strain at the peak of a
+    test with lateral gauges and acoustic emission)."""
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
                          iterations=iterations, method="gauss-newton",
                          curve_tolerance=curve_tolerance)
     probe = _probe(specimen, config, options)
     t0 = time.perf_counter()
-    keys = CURVE_KEYS if curve else KEYS
+    keys = tuple(keys) if keys else (CURVE_KEYS if curve else KEYS)
     targets, truth_result = _synthetic(probe, truth, truth_seeds, keys, tolerance)
     truth_summary = truth_result.summary
     lab = synthetic_curve(probe, truth_result) if curve else None

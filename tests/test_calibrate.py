@@ -842,8 +842,8 @@ def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tm
     With 4 seeds it missed the crack initiation ratio (3 %) after 46 checks: that figure's seed noise is larger."""
     from calibrate.recovery import config_values, recover
 
-    truth = config_values(medium, FIT, strain_threshold=0.3)
-    out = recover(medium, FIT, truth, START_FACTORS,
+    truth = config_values(medium, SLOWER, strain_threshold=0.3)  # the truth must be quasi-static: not at FIT's 0.4 m/s
+    out = recover(medium, SLOWER, truth, START_FACTORS,
                   seeds=8, truth_seeds=range(8), out_dir=str(tmp_path), log=lambda *a: None,
                   tolerance={"peak_lateral_strain": 0.06})
     assert out["converged"], out["status"]
