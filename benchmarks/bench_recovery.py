@@ -8,7 +8,12 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
     python benchmarks/bench_recovery.py --curve --strain-measure platen --start strain_threshold=1   # a start at the ratio
     python benchmarks/bench_recovery.py --curve --strain-measure platen --specimen default   # 412 spheres, ~25 min
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
+    # the recovery (16 held-out seeds, 3 %), with the figures beside the curve that see the Weibull modulus:
+    python benchmarks/bench_recovery.py --curve --strain-measure platen --truth-seeds 100 --truth-k 16 --tolerance 0.03 \
+        --targets young_gpa,ucs_mpa,peak_strain,crack_initiation_ratio,peak_lateral_strain   # ~7 min
 
+The platens move at ``--speed`` (default 0.1 m/s), and the truth's ensemble must pass the UCS scene's quasi-static
+check (``calibrate.recovery`` raises otherwise): a truth with a dynamic offset cannot be met by a fit that slows down.
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
 act: at the default ratio the strain term is negligible in compression and no UCS figure sees the strain threshold).
 Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
