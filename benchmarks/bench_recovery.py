@@ -120,6 +120,7 @@ def main(argv=None):
           f"(load {machine['load_avg_1min']:.2f} before)")
     name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else
                                            f"recovery_truth_seeds{a.truth_seeds}-{a.truth_seeds + k_truth - 1}")
+    name += f"_seeds{seeds}" if seeds != 8 and not a.tiny else ""
     name += "_curve" if a.curve else ""
     name += "_platen" if a.strain_measure == "platen" else ""
     name += "_default-specimen" if a.specimen == "default" else ""

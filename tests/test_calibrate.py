@@ -885,3 +885,24 @@ def test_recovery_of_the_strength_parameters_from_the_platen_curve(medium, tmp_p
         assert abs(out["metrics"][k]["relative_error"]) <= 0.03, (k, out["metrics"][k])
     assert out["curve"]["rms_misfit_fraction"] <= 0.03
     assert out["forward_equivalents"] <= 60
+
+
+def test_a_recovery_refuses_a_truth_that_is_not_quasi_static(medium, monkeypatch):
+    """Issue #14 item 0: every truth run is quasi-static.  A truth ensemble that fails the UCS scene's check (its
+    platen stresses differ by more than QS_WARN before the peak: measured 8.5 % for the 242-sphere truth at 0.4 m/s)
+    has a dynamic offset in its figures that a fit which slows its platens cannot meet: the recovery raises."""
+    import calibrate.recovery as recovery
+
+    status = "not quasi-static: UCS (the worst seed): top and bottom platen stresses differ by 8.5 % before the peak"
+
+    class NotQuasiStatic:  # stands in for the ensemble's run: only its verdict matters here
+        def __init__(self, setup, seeds, threads=None):
+            pass
+
+        def run(self):
+            return type("Result", (), {"summary": {"quasi_static": False, "status": status}})()
+
+    monkeypatch.setattr(recovery, "SeedEnsemble", NotQuasiStatic)
+    probe = recovery._probe(medium, FIT)
+    with pytest.raises(ValueError, match="truth's ensemble is not quasi-static"):
+        recovery.synthetic_targets(probe, recovery.config_values(medium, FIT), seeds=range(2))
