@@ -856,7 +856,7 @@ def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tm
     assert summary["best_check"].startswith("Gauss-Newton")
 
 
-@pytest.mark.slow  # ~7 min on 2 cores (40 eight-seed checks, 27 of them runs); benchmarks/bench_recovery.py is its benchmark
+@pytest.mark.slow  # 337 s on 2 cores (40 eight-seed checks, 27 of them runs); benchmarks/bench_recovery.py is its benchmark
 def test_recovery_of_the_strength_parameters_from_the_platen_curve(medium, tmp_path):
     """Issue #14 item 4 on a small specimen (242 spheres, float32, 0.1 m/s: the truth quasi-static): the targets are a
     16-seed mean that the fit's 8 seeds are not part of (seeds 100-115), on the platen travel, with the figures a
