@@ -832,7 +832,7 @@ def test_the_curve_points_noise_is_the_seeds_covariance_made_invertible(specimen
                                rtol=1e-12, atol=1e-18)
 
 
-@pytest.mark.slow  # ~6 min on 2 cores (about 30 eight-seed checks); benchmarks/bench_recovery.py measures the rest
+@pytest.mark.slow  # 222 s on 2 cores at 0.15 m/s (session 15); benchmarks/bench_recovery.py measures the rest
 def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tmp_path):
     """The hard model (242 spheres, 8 seeds, float32): targets from the model's own seed mean at known parameters (the
     strain threshold x 0.3, where both terms of the breakage measure act), the fit started from the strain threshold
