@@ -124,7 +124,7 @@ def main(argv=None):
     name += "_curve" if a.curve else ""
     name += "_platen" if a.strain_measure == "platen" else ""
     name += "_default-specimen" if a.specimen == "default" else ""
-    if keys and tuple(keys) != (CURVE_KEYS if a.curve else KEYS):
+    if keys and keys != (CURVE_KEYS if a.curve else KEYS):
         name += "_targets-" + "-".join(keys)
     name += "".join(f"_start-{k}{v:g}" for k, v in start.items() if v != START[k])
     save_results(name, out, a.out)

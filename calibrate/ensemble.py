@@ -34,7 +34,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bpmjax.core.build import weibull_draws
-from bpmjax.scenes.ucs import CURVE_COLUMNS, judge_peak, judge_quasi_static, run_ucs, summarize
+from bpmjax.scenes.ucs import CURVE_COLUMNS, QuasiStaticError, judge_peak, judge_quasi_static, run_ucs, summarize
 
 #: the metrics of a member's summary whose spread over the seeds is reported
 SPREAD_METRICS = ("young_gpa", "young_secant_gpa", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_mpa",
@@ -130,7 +130,8 @@ class SeedEnsemble:
 
     def run(self, progress: bool = False, quasi_static: str = "ignore") -> EnsembleResult:
         """Every member to its own stop point (each exactly its single run); the mean curve over the points
-        every member has (up to the first member's stop)."""
+        every member has (up to the first member's stop).  ``quasi_static``: the verdict on the worst seed, as
+        ``run_ucs``'s ("ignore", "warn", or "raise": ``QuasiStaticError`` holding the ensemble's result)."""
         t0 = time.perf_counter()
         runs = run_members(self.member, len(self.seeds), self.threads, progress, f"ucs x {len(self.seeds)} seeds")
         return self._result(runs, time.perf_counter() - t0, quasi_static)
@@ -158,9 +159,13 @@ class SeedEnsemble:
         add_seed_figures(summary, per, SPREAD_METRICS)
         summary["mean_curve"] = {k: float(of_mean[k]) for k in SPREAD_METRICS}
         summary["peak_reached"] = all(p.get("peak_reached", True) for p in per)  # every member softened past its peak
-        judge_quasi_static(summary, "UCS (the worst seed): top and bottom platen stresses", setup.speed, quasi_static)
+        message = judge_quasi_static(summary, "UCS (the worst seed): top and bottom platen stresses", setup.speed,
+                                     quasi_static)
         judge_peak(summary, setup)
         summary["units"] += ("; metrics: means over the seeds of each seed's metric; seed_spread: their standard "
                              "deviation over the seeds, in each metric's unit; mean_curve: the metrics of the mean curve")
-        return EnsembleResult(curve, summary, members, setup, steps, wall)
+        result = EnsembleResult(curve, summary, members, setup, steps, wall)
+        if message is not None and quasi_static == "raise":  # as run_ucs: the result travels with the error
+            raise QuasiStaticError(message, result)
+        return result
 

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from bpmjax.scenes.metrics import rising_points
-from bpmjax.scenes.ucs import metric_strain
+from bpmjax.scenes.ucs import QuasiStaticError, metric_strain
 
 from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
@@ -72,10 +72,12 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
 
 def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
     """(SummaryTargets, the ensemble's result) of ``synthetic_targets``."""
-    res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run()
+    try:  # a truth with a dynamic offset in its figures: the fit, once it slows, cannot meet them
+        res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run(quasi_static="raise")
+    except QuasiStaticError as e:
+        raise ValueError(f"the truth's ensemble is not quasi-static: {e} (issue #14 item 0: every truth run is "
+                         f"quasi-static)") from e
     s = res.summary
-    if not s["quasi_static"]:  # a truth with a dynamic offset in its figures: the fit, once it slows, cannot meet them
-        raise ValueError(f"the truth's ensemble is {s['status']} (issue #14 item 0: every truth run is quasi-static)")
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
     if bad:

@@ -893,14 +893,17 @@ def test_a_recovery_refuses_a_truth_that_is_not_quasi_static(medium, monkeypatch
     has a dynamic offset in its figures that a fit which slows its platens cannot meet: the recovery raises."""
     import calibrate.recovery as recovery
 
-    status = "not quasi-static: UCS (the worst seed): top and bottom platen stresses differ by 8.5 % before the peak"
+    from bpmjax.scenes.ucs import QuasiStaticError
 
-    class NotQuasiStatic:  # stands in for the ensemble's run: only its verdict matters here
+    message = "UCS (the worst seed): top and bottom platen stresses differ by 8.5 % before the peak"
+
+    class NotQuasiStatic:  # stands in for the ensemble (test_ensemble checks that its own run raises so)
         def __init__(self, setup, seeds, threads=None):
             pass
 
-        def run(self):
-            return type("Result", (), {"summary": {"quasi_static": False, "status": status}})()
+        def run(self, quasi_static="ignore"):
+            assert quasi_static == "raise"  # the recovery asks for the verdict
+            raise QuasiStaticError(message, None)
 
     monkeypatch.setattr(recovery, "SeedEnsemble", NotQuasiStatic)
     probe = recovery._probe(medium, FIT)

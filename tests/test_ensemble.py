@@ -1,5 +1,6 @@
 """Seed ensembles (calibrate.ensemble): each member is the `bpmjax ucs` run of its seed, the ensemble's figures
 are the means over those independent single runs, and a fit judges the mean (threads change nothing)."""
+import dataclasses
 import json
 import math
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from bpmjax.packing.specimen import pack
-from bpmjax.scenes.ucs import build_ucs, load_config, replace_config, run_ucs
+from bpmjax.scenes.ucs import QuasiStaticError, build_ucs, load_config, replace_config, run_ucs
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.ensemble import SPREAD_METRICS, SeedEnsemble, seed_model
 from calibrate.fit import FitOptions, Fitter
@@ -113,3 +114,17 @@ def test_a_fit_judges_the_mean_of_its_seeds(specimen, singles, ensemble, tmp_pat
         np.testing.assert_array_equal(final.curve[col], ensemble.curve[col])
     with open(tmp_path / "summary.json") as fh:
         assert json.load(fh)["metrics"]["young_gpa"]["seed_spread"] > 0
+
+
+def test_an_ensemble_asked_to_raise_raises_on_its_worst_seed(specimen, singles):
+    """run(quasi_static="raise") raises QuasiStaticError, with the ensemble's result, when one seed's platen stresses
+    disagree beyond the UCS scene's limit (here the seeds' own runs, one marked 20 % off), as run_ucs does; "ignore"
+    returns the same verdict in the summary."""
+    ens = SeedEnsemble(seeded(specimen, SEEDS[0]), SEEDS)
+    assert ens._result(singles, 0.0, "raise").summary["quasi_static"]  # the runs themselves are quasi-static
+    fast = [dataclasses.replace(r, summary={**r.summary, "quasi_static_error": 0.2 if k == 1 else
+                                            r.summary["quasi_static_error"]}) for k, r in enumerate(singles)]
+    with pytest.raises(QuasiStaticError, match="differ by 20.0 %") as e:
+        ens._result(fast, 0.0, "raise")
+    assert not e.value.result.summary["quasi_static"] and e.value.result.summary["quasi_static_error"] == 0.2
+    assert not ens._result(fast, 0.0, "ignore").summary["quasi_static"]
