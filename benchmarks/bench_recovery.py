@@ -8,6 +8,7 @@ at known parameters, fitted from a start off by x2 in the threshold ratio and x1
     python benchmarks/bench_recovery.py --curve --strain-measure platen --start strain_threshold=1   # a start at the ratio
     python benchmarks/bench_recovery.py --curve --strain-measure platen --specimen default   # 412 spheres, ~25 min
     python benchmarks/bench_recovery.py --tiny --out DIR # smoke run: 2 seeds, 2 steps
+    python benchmarks/bench_recovery.py ... --bts         # and BTS at the truth and at the fitted point (not a target)
     # the recovery (16 held-out seeds, 3 %), with the figures beside the curve that see the Weibull modulus:
     python benchmarks/bench_recovery.py --curve --strain-measure platen --truth-seeds 100 --truth-k 16 --tolerance 0.03 \
         --targets young_gpa,ucs_mpa,peak_strain,crack_initiation_ratio,peak_lateral_strain   # ~7 min
@@ -19,7 +20,10 @@ act: at the default ratio the strain term is negligible in compression and no UC
 Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
 with ``--tolerance`` (the lateral strain twice it).  With ``--curve``: the truth's mean curve (its rising points on the
 gauge) is the lab curve, judged by its RMS misfit (``--curve-tolerance``, default ``--tolerance``), beside E, UCS and
-peak strain, the figures a lab curve gives.  By default the truth's seeds are the fit's own (0..K-1): the
+peak strain, the figures a lab curve gives.  BTS (the Brazilian check of ``calibrate.tension`` on the config's disc,
+float64, about 100 s per 8 seeds) enters as a target with ``--targets ...,bts_mpa`` (every check of the fit runs it)
+or, with ``--bts``, as a prediction: the check at the truth over its seeds and at the fitted point over the fit's,
+after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.  By default the truth's seeds are the fit's own (0..K-1): the
 fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
 and whether the stage finds them, apart from seed noise.  Printed and written as ``recovery.json`` into ``--out``
 (default benchmarks/results) with the machine's load.
@@ -64,6 +68,9 @@ def main(argv=None):
     p.add_argument("--targets", default=None, metavar="KEY,KEY",
                    help="the summary targets, comma-separated (default young_gpa,ucs_mpa,peak_strain,peak_lateral_strain,"
                         "crack_initiation_ratio; with --curve young_gpa,ucs_mpa,peak_strain)")
+    p.add_argument("--bts", action="store_true",
+                   help="after the fit, the Brazilian check at the truth (its seeds) and at the fitted point (the fit's): "
+                        "the fitted point's BTS against the truth's, a prediction (BTS not a target)")
     p.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, 2 Gauss-Newton steps")
     p.add_argument("--out", default=os.path.join(HERE, "results"))
     a = p.parse_args(argv)
@@ -71,7 +78,7 @@ def main(argv=None):
     from bpmjax.packing.specimen import pack
     from bpmjax.scenes.ucs import load_config, load_specimen, replace_config
     from calibrate.defaults import DEFAULT_CONFIG
-    from calibrate.recovery import CURVE_KEYS, KEYS, config_values, recover
+    from calibrate.recovery import CURVE_KEYS, KEYS, TARGET_KEYS, config_values, recover
 
     start = dict(START)
     for item in a.start:
@@ -83,8 +90,13 @@ def main(argv=None):
         except ValueError:
             p.error(f"--start {item}: FACTOR must be a number, as in strain_threshold=2")
     keys = tuple(k.strip() for k in a.targets.split(",")) if a.targets else None
-    if keys and set(keys) - set(KEYS):
-        p.error(f"--targets {a.targets}: each KEY is one of {', '.join(KEYS)}")
+    if keys and set(keys) - set(TARGET_KEYS):
+        p.error(f"--targets {a.targets}: each KEY is one of {', '.join(TARGET_KEYS)}")
+    if a.bts or "bts_mpa" in (keys or ()):
+        import jax
+
+        # the Brazilian check's disc runs in float64 (calibrate.tension: float32 cannot resolve its slow platen)
+        jax.config.update("jax_enable_x64", True)
     seeds = 2 if a.tiny else a.seeds
     k_truth = seeds if a.truth_k is None else a.truth_k
     cfg = replace_config(load_config(DEFAULT_CONFIG), {"platens": {"speed": a.speed},
@@ -95,14 +107,15 @@ def main(argv=None):
     else:
         sp = load_specimen(cfg)
     truth = config_values(sp, cfg, strain_threshold=0.3)
-    tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
+    tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa")}
     tol["peak_lateral_strain"] = 2 * a.tolerance
     machine = machine_info()
     with tempfile.TemporaryDirectory() as work:
         out = recover(sp, cfg, truth, start, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
                       iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
-                      curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance, keys=keys)
+                      curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance, keys=keys,
+                      bts_check=a.bts)
     out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
     for k, e in out["parameter_error"].items():
         ident = out.get("identifiable", {}).get(k)
@@ -116,6 +129,11 @@ def main(argv=None):
         c = out["curve"]
         print(f"{'curve':<24} RMS misfit {c['rms_misfit_mpa']:.3g} MPa = {c['rms_misfit_fraction'] * 100:.2f} % of the "
               f"lab's peak (tolerance {c['tolerance'] * 100:g} %)")
+    if "bts" in out:
+        b = out["bts"]
+        print(f"{'BTS' + ('' if b['target'] else ' (predicted, not a target)'):<24} truth {b['truth_mpa']:.4g} MPa "
+              f"(seed sd {b['truth_seed_spread_mpa']:.3g})  fitted point {b['fitted_mpa']:.4g} MPa  error "
+              f"{b['relative_error'] * 100:+.2f} %")
     print(f"{out['status']}; {out['checks']} checks, {out['member_runs']} member runs, {out['wall_seconds']:.0f} s "
           f"(load {machine['load_avg_1min']:.2f} before)")
     name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else
@@ -127,6 +145,7 @@ def main(argv=None):
     if keys and keys != (CURVE_KEYS if a.curve else KEYS):
         name += "_targets-" + "-".join(keys)
     name += "".join(f"_start-{k}{v:g}" for k, v in start.items() if v != START[k])
+    name += "_bts" if a.bts else ""
     save_results(name, out, a.out)
     return 0
 

@@ -2,6 +2,8 @@
 
     python benchmarks/bench_tension.py                 # 8 seeds, 3 checks (about 3 minutes on 2 cores)
     python benchmarks/bench_tension.py --params DIR/params.json --config UCS.toml --seeds 8
+    python benchmarks/bench_tension.py --point recovery-truth   # the recovery's truth (eps_th x 0.3), about 7 minutes
+    python benchmarks/bench_tension.py --recovered benchmarks/results/recovery_*.json   # BTS at recovered points
     python benchmarks/bench_tension.py --tiny --out DIR  # smoke run: 2 seeds, platens 8 x faster
 
 Figures (printed, and written as ``tension.json`` into ``--out``, default benchmarks/results): the disc's sphere
@@ -15,8 +17,15 @@ the seconds are upper bounds).
 
 The default point is the main job's fit (``bpmjax-calibrate fit`` on calibrate/data/default.toml, its
 params.json): E_b, eps_th, theta_th below, diameter ratio 1/12, Weibull modulus 6; ``--params`` reads a fit's
-params.json instead.  The UCS config is the calibration's default; the check applies the values by
+params.json instead, and ``--point recovery-truth`` the truth of ``benchmarks/bench_recovery.py`` (the config's
+parameters with the strain threshold x 0.3, where both terms of the Kun-Herrmann measure act in the UCS test;
+written as ``tension_recovery_truth.json``).  The UCS config is the calibration's default; the check applies the values by
 similarity, as the fit does.
+
+``--recovered FILE ...`` (results of ``benchmarks/bench_recovery.py``): for each, the check at its truth over its
+truth's seeds and at its fitted point over the fit's seeds (0 .. K-1), and the fitted point's BTS error: whether a BTS
+target would have told that point from the truth (the recoveries' targets have no BTS).  Written as
+``tension_recovered.json``; each truth's check runs once.
 """
 from __future__ import annotations
 
@@ -54,6 +63,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=None, help="the UCS calibration config (default calibrate/data/default.toml)")
     ap.add_argument("--params", default=None, help="a fit's params.json (default: the main job's point)")
+    ap.add_argument("--point", choices=("main-job", "recovery-truth"), default="main-job",
+                    help="the point checked without --params: the main job's fit (default) or the recovery's truth")
+    ap.add_argument("--recovered", nargs="+", default=None, metavar="FILE",
+                    help="bench_recovery results: BTS at each one's truth and fitted point")
     ap.add_argument("--seeds", type=int, default=8, help="disorder seeds per check (0 .. K-1)")
     ap.add_argument("--threads", type=int, default=None, help="members at once (default one per core)")
     ap.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, platens 8 x faster (not quasi-static)")
@@ -69,23 +82,35 @@ def main(argv=None) -> int:
     from calibrate.defaults import DEFAULT_CONFIG
     from calibrate.tension import TensionCheck
 
-    values = read_params(args.params) if args.params else dict(MAIN_JOB)
+    cfg = load_config(args.config or DEFAULT_CONFIG)
+    if args.params:
+        values = read_params(args.params)
+    elif args.point == "recovery-truth":
+        from calibrate.recovery import config_values
+
+        values = config_values(None, cfg, strain_threshold=0.3)  # as bench_recovery's truth (no UCS specimen needed)
+    elif args.recovered:
+        with open(args.recovered[0]) as fh:
+            values = json.load(fh)["truth"]  # the base is built at its diameter ratio
+    else:
+        values = dict(MAIN_JOB)
     seeds = list(range(2 if args.tiny else args.seeds))
     speed_factor = 8.0 if args.tiny else 1.0
-    cfg = load_config(args.config or DEFAULT_CONFIG)
     t0 = time.perf_counter()
     check = TensionCheck(cfg, threads=args.threads)
     check.base(values.get("diameter_ratio"))
     build_s = time.perf_counter() - t0
 
-    def one(vals, what):
+    def one(vals, what, on=None):
         load = os.getloadavg()[0]
-        r = check.run(vals, seeds, speed_factor=speed_factor)
-        print(f"{what}: BTS {r['bts_mpa']:.3f} +- {r['seed_spread']['bts_mpa']:.3f} MPa (sd over {len(seeds)} seeds), "
+        r = check.run(vals, on or seeds, speed_factor=speed_factor)
+        print(f"{what}: BTS {r['bts_mpa']:.3f} +- {r['seed_spread']['bts_mpa']:.3f} MPa (sd over {len(r['seeds'])} seeds), "
               f"worst quasi-static error {r['quasi_static_error'] * 100:.1f} %, {r['steps']} steps, "
               f"{r['wall_seconds']:.1f} s at load {load:.2f}", flush=True)
         return {"load_avg_1min_before": load, **{k: v for k, v in r.items() if k != "units"}}
 
+    if args.recovered:
+        return recovered(args, check, one)
     first = one(values, "base (compiling)")
     base = one(values, "base")
     slopes = {}
@@ -110,7 +135,38 @@ def main(argv=None) -> int:
                "slopes": slopes,
                "notes": "wall_seconds: one check of all seeds (threads one per core) on a shared machine, an upper "
                         "bound; load_avg_1min_before: the 1-minute load average before each check"}
-    save_results("tension_tiny" if args.tiny else "tension", payload, args.out)
+    name = "tension_recovery_truth" if args.point == "recovery-truth" and not args.params else "tension"
+    save_results(name + ("_tiny" if args.tiny else ""), payload, args.out)
+    return 0
+
+
+def recovered(args, check, one) -> int:
+    """``--recovered``: BTS at each recovery result's truth (its truth seeds, once per truth) and fitted point."""
+    truths, rows = {}, []
+    for path in args.recovered:
+        with open(path) as fh:
+            r = json.load(fh)
+        truth = {k: float(v) for k, v in r["truth"].items()}
+        key = json.dumps([truth, r["truth_seeds"]], sort_keys=True)
+        if key not in truths:
+            truths[key] = check.run(truth, r["truth_seeds"])
+            t = truths[key]
+            print(f"truth of {os.path.basename(path)}: BTS {t['bts_mpa']:.3f} +- {t['seed_spread']['bts_mpa']:.3f} MPa "
+                  f"over seeds {r['truth_seeds'][0]}-{r['truth_seeds'][-1]}, {t['wall_seconds']:.0f} s", flush=True)
+        t = truths[key]
+        fitted = one({**truth, **{k: float(v) for k, v in r["fitted"].items()}}, f"fitted point of {os.path.basename(path)}",
+                     list(range(int(r["seeds"]))))
+        err = fitted["bts_mpa"] / t["bts_mpa"] - 1.0
+        print(f"  BTS error {err * 100:+.2f} % (the recovery: {r['status']}; parameter errors "
+              + ", ".join(f"{k} {v * 100:+.1f} %" for k, v in r["parameter_error"].items()) + ")", flush=True)
+        rows.append({"file": os.path.basename(path), "n_particles": r.get("n_particles"), "status": r["status"],
+                     "parameter_error": r["parameter_error"], "threshold_ratio_error": r["threshold_ratio_error"],
+                     "truth_bts_mpa": t["bts_mpa"], "truth_bts_seed_spread_mpa": t["seed_spread"]["bts_mpa"],
+                     "truth_quasi_static_error": t["quasi_static_error"], "fitted": fitted, "bts_relative_error": err})
+    payload = {"benchmark": "tension_recovered", "machine": machine_info(), "rows": rows,
+               "notes": "the Brazilian check (the UCS config's disc) at each recovery's truth over its truth's seeds "
+                        "and at its fitted point over the fit's seeds; wall_seconds on a 2-core machine"}
+    save_results("tension_recovered", payload, args.out)
     return 0
 
 

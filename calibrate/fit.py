@@ -527,11 +527,21 @@ class Fitter:
         key = _run_key("tension", values)
         entry = self._runs.get(key)
         if entry is None:
-            if self._tension is None:
-                self._tension = TensionCheck(self.base_config, threads=self.options.threads)
-            entry = {"summary": self._tension.run(values, self.seeds())}
+            entry = {"summary": self.tension_check.run(values, self.seeds())}
             self._record(key, entry)
         return entry["summary"]
+
+    @property
+    def tension_check(self) -> TensionCheck:
+        """The fit's Brazilian check (``calibrate.tension.TensionCheck`` of its config), built when first needed (its
+        disc packed, its model built and compiled once); settable, to share one between fitters of one config."""
+        if self._tension is None:
+            self._tension = TensionCheck(self.base_config, threads=self.options.threads)
+        return self._tension
+
+    @tension_check.setter
+    def tension_check(self, check):
+        self._tension = check
 
     @staticmethod
     def _merged(ucs: dict, tension: dict) -> dict:

@@ -34,6 +34,13 @@ from .targets import LabCurve, SummaryTargets, crack_initiation_ratio_of
 KEYS = ("young_gpa", "ucs_mpa", "peak_strain", "peak_lateral_strain", "crack_initiation_ratio")
 #: the summary targets beside a synthetic lab curve: those a lab curve gives (``targets_from_curve``, no lateral strain)
 CURVE_KEYS = ("young_gpa", "ucs_mpa", "peak_strain")
+#: the keys a recovery may target: KEYS, and the Brazilian tensile strength (``calibrate.tension``: the truth's is the
+#: Brazilian check over the truth's seeds on the config's disc, and every check of the fit runs one more).  Measured
+#: at the recovery's truth (the default parameters with eps_th x 0.3, the config's 96-sphere disc, 8 seeds,
+#: ``benchmarks/bench_tension.py --point recovery-truth``): d log BTS / d log eps_th = 0.015 +- 0.035 (per seed),
+#: d log BTS / d log theta_th = 0.959 +- 0.050: the disc fails under its platens on the bending term, not by splitting
+#: at its centre, so BTS carries what UCS carries (the angle threshold) and nothing of the threshold ratio.
+TARGET_KEYS = KEYS + ("bts_mpa",)
 FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
 
 
@@ -70,13 +77,31 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
                     source="synthetic: the model's mean curve at known parameters")
 
 
+def brazilian(fitter: Fitter, values: dict, seeds, what: str) -> dict:
+    """The Brazilian check (``Fitter.tension_check``) at ``values`` over ``seeds``: its summary.  Raises ValueError for
+    ``what`` (the truth) where a member reached no peak (no BTS) or the check is not quasi-static."""
+    r = fitter.tension_check.run(values, list(seeds))
+    if not r["peak_reached"]:
+        raise ValueError(f"the Brazilian check at {what} has no BTS: {r['status']}")
+    if not r["quasi_static"]:
+        raise ValueError(f"the Brazilian check at {what} is not quasi-static: its platen forces differ by "
+                         f"{r['quasi_static_error'] * 100:.1f} % (issue #14 item 0: every truth run is quasi-static)")
+    return r
+
+
 def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
-    """(SummaryTargets, the ensemble's result) of ``synthetic_targets``."""
+    """(SummaryTargets, the ensemble's result; with ``bts_mpa`` among ``keys`` its summary carries the Brazilian
+    check's BTS, ``Fitter._merged``) of ``synthetic_targets``."""
+    unknown = set(keys) - set(TARGET_KEYS)
+    if unknown:
+        raise ValueError(f"a recovery targets {', '.join(TARGET_KEYS)}; not {', '.join(sorted(unknown))}")
     try:  # a truth with a dynamic offset in its figures: the fit, once it slows, cannot meet them
         res = SeedEnsemble(fitter.ucs_setup(truth), list(seeds), fitter.options.threads).run(quasi_static="raise")
     except QuasiStaticError as e:
         raise ValueError(f"the truth's ensemble is not quasi-static: {e} (issue #14 item 0: every truth run is "
                          f"quasi-static)") from e
+    if "bts_mpa" in keys:
+        res.summary = Fitter._merged(res.summary, brazilian(fitter, truth, seeds, "the truth"))
     s = res.summary
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
@@ -90,7 +115,7 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
 def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 8, truth_seeds=range(100, 116),
             tolerance: dict | None = None, feature_runs: int = 24, iterations: int = 12, out_dir: str, log=print,
             threads=None, uncertainty: bool = False, curve: bool = False,
-            curve_tolerance: float = 0.05, keys=None) -> dict:
+            curve_tolerance: float = 0.05, keys=None, bts_check: bool = False) -> dict:
     """Fit the synthetic targets of ``truth`` from ``truth`` x ``start_factors`` ({name: factor}) and report:
     {"truth", "start", "fitted", "parameter_error" {name: relative}, "metrics" (the fit's summary entries),
     "status", "converged", "checks", "member_runs", "forward_equivalents", "wall_seconds", "targets", and with
@@ -98,7 +123,10 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     truth's mean curve is the lab curve too, and the summary targets are CURVE_KEYS (the report adds "curve", the
     fit's curve entry).  ``keys``: the summary targets, replacing KEYS or CURVE_KEYS (with ``curve``, the figures a lab
     test gives beside its curve: CURVE_KEYS plus the crack initiation ratio and the lateral strain at the peak of a
-    test with lateral gauges and acoustic emission)."""
+    test with lateral gauges and acoustic emission; ``bts_mpa`` among them: the fit runs its Brazilian check at every
+    check).  The report's "bts" {truth_mpa, fitted_mpa, relative_error, their seed spreads, "target"}: the fit's BTS
+    against the truth's where BTS is a target, and with ``bts_check`` where it is not (the Brazilian check at the
+    truth over its seeds and at the fitted point over the fit's, after the fit: a prediction, not in its cost)."""
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
                          iterations=iterations, method="gauss-newton",
                          curve_tolerance=curve_tolerance)
@@ -110,6 +138,8 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     lab = synthetic_curve(probe, truth_result) if curve else None
     truth_wall = time.perf_counter() - t0
     f = Fitter(targets, curve=lab, config=config, specimen=specimen, options=options, log=log)
+    if "bts_mpa" in keys:
+        f.tension_check = probe.tension_check  # the disc the truth's BTS came from, built and compiled once
     start = dict(truth)
     for k, factor in start_factors.items():
         start[k] = truth[k] * factor
@@ -119,10 +149,26 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     wall = time.perf_counter() - t0
     fitted = {k: float(params[k]["value"]) for k in FITTED}
     extra = {}
+    if "bts_mpa" in keys:
+        m = summary["metrics"]["bts_mpa"]
+        spread = truth_summary["seed_spread"]["bts_mpa"]
+        extra["bts"] = {"target": True, "truth_mpa": m["target"], "fitted_mpa": m["achieved"],
+                        "relative_error": m["relative_error"], "truth_seed_spread_mpa": spread,
+                        "fitted_seed_spread_mpa": m.get("seed_spread")}
+    elif bts_check:
+        t0 = time.perf_counter()
+        at_truth = brazilian(f, truth, truth_seeds, "the truth")
+        at_fit = f.tension_check.run({**truth, **fitted}, f.seeds())
+        extra["bts"] = {"target": False, "truth_mpa": at_truth["bts_mpa"], "fitted_mpa": at_fit["bts_mpa"],
+                        "relative_error": at_fit["bts_mpa"] / at_truth["bts_mpa"] - 1.0,
+                        "truth_seed_spread_mpa": at_truth["seed_spread"]["bts_mpa"],
+                        "fitted_seed_spread_mpa": at_fit["seed_spread"]["bts_mpa"],
+                        "fitted_quasi_static_error": at_fit["quasi_static_error"],
+                        "wall_seconds": time.perf_counter() - t0}
     if uncertainty:
-        extra = {"identifiable": {k: params[k].get("identifiable") for k in FITTED},
-                 "sigma_relative": {k: params[k].get("sigma_relative") for k in FITTED},
-                 "sensitivity": summary.get("sensitivity")}
+        extra |= {"identifiable": {k: params[k].get("identifiable") for k in FITTED},
+                  "sigma_relative": {k: params[k].get("sigma_relative") for k in FITTED},
+                  "sensitivity": summary.get("sensitivity")}
     return {**extra, "truth": dict(truth), "start": start, "fitted": fitted,
             "parameter_error": {k: fitted[k] / truth[k] - 1.0 for k in FITTED},
             "threshold_ratio_error": (fitted["angle_threshold"] / fitted["strain_threshold"])

@@ -909,3 +909,53 @@ def test_a_recovery_refuses_a_truth_that_is_not_quasi_static(medium, monkeypatch
     probe = recovery._probe(medium, FIT)
     with pytest.raises(ValueError, match="truth's ensemble is not quasi-static"):
         recovery.synthetic_targets(probe, recovery.config_values(medium, FIT), seeds=range(2))
+
+
+class _Figures:  # a seed ensemble's result as the recovery reads it
+    def __init__(self, summary):
+        self.summary = summary
+
+
+def test_a_recovery_takes_the_truth_bts_from_the_brazilian_check_of_its_seeds(medium, monkeypatch):
+    """BTS among a recovery's targets (``calibrate.recovery.TARGET_KEYS``): the truth's BTS is the fit's Brazilian check
+    (``Fitter.tension_check``) at the truth over the truth's seeds, its spread carried beside the UCS figures'; a
+    check that reached no peak or is not quasi-static is refused, as a UCS truth is, and an unknown key is named."""
+    import calibrate.recovery as recovery
+
+    class Ensemble:  # the UCS truth in closed form, quasi-static
+        def __init__(self, setup, seeds, threads=None):
+            self.seeds = list(seeds)
+
+        def run(self, quasi_static="ignore"):
+            assert quasi_static == "raise"
+            return _Figures({"young_gpa": 50.0, "ucs_mpa": 150.0, "seeds": self.seeds,
+                             "seed_spread": {"young_gpa": 1.0, "ucs_mpa": 5.0}})
+
+    class Disc:  # the Brazilian check: BTS grows with the seed number, so the mean says which seeds it ran
+        def __init__(self, **verdict):
+            self.verdict, self.calls = {"quasi_static": True, "quasi_static_error": 0.01, "peak_reached": True,
+                                        "status": "complete", **verdict}, []
+
+        def run(self, values, seeds):
+            self.calls.append((dict(values), list(seeds)))
+            per = [10.0 + s for s in seeds]
+            return {"bts_mpa": float(np.mean(per)), "seed_metrics": {"bts_mpa": per},
+                    "seed_spread": {"bts_mpa": float(np.std(per, ddof=1))}, **self.verdict}
+
+    monkeypatch.setattr(recovery, "SeedEnsemble", Ensemble)
+    probe = recovery._probe(medium, FIT)
+    truth = recovery.config_values(medium, FIT, strain_threshold=0.3)
+    probe.tension_check = Disc()
+    targets, summary = recovery.synthetic_targets(probe, truth, seeds=range(100, 104), keys=("young_gpa", "ucs_mpa", "bts_mpa"))
+    assert probe.tension_check.calls == [(truth, [100, 101, 102, 103])]
+    assert targets.bts_mpa == pytest.approx(10.0 + 101.5) and targets.tolerance["bts_mpa"] == 0.03
+    assert targets.ucs_mpa == 150.0
+    assert summary["seed_spread"]["bts_mpa"] == pytest.approx(np.std([110, 111, 112, 113], ddof=1))
+    assert summary["seed_spread"]["ucs_mpa"] == 5.0
+    for verdict, match in (({"peak_reached": False, "status": "no peak (seeds [101])"}, "has no BTS: no peak"),
+                           ({"quasi_static": False, "quasi_static_error": 0.12}, "not quasi-static: .* 12.0 %")):
+        probe.tension_check = Disc(**verdict)
+        with pytest.raises(ValueError, match=match):
+            recovery.synthetic_targets(probe, truth, seeds=range(2), keys=("ucs_mpa", "bts_mpa"))
+    with pytest.raises(ValueError, match="not poisson"):
+        recovery.synthetic_targets(probe, truth, seeds=range(2), keys=("ucs_mpa", "poisson"))
