@@ -18,7 +18,7 @@ check (``calibrate.recovery`` raises otherwise): a truth with a dynamic offset c
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
 act: at the default ratio the strain term is negligible in compression and no UCS figure sees the strain threshold).
 Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
-with ``--tolerance`` (the lateral strain twice it).  With ``--curve``: the truth's mean curve (its rising points on the
+with ``--tolerance`` (the lateral strain and BTS twice it, for their seed noise).  With ``--curve``: the truth's mean curve (its rising points on the
 gauge) is the lab curve, judged by its RMS misfit (``--curve-tolerance``, default ``--tolerance``), beside E, UCS and
 peak strain, the figures a lab curve gives.  BTS (the Brazilian check of ``calibrate.tension`` on the config's disc,
 float64, about 100 s per 8 seeds) enters as a target with ``--targets ...,bts_mpa`` (every check of the fit runs it)
@@ -107,8 +107,11 @@ def main(argv=None):
     else:
         sp = load_specimen(cfg)
     truth = config_values(sp, cfg, strain_threshold=0.3)
-    tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa")}
-    tol["peak_lateral_strain"] = 2 * a.tolerance
+    tol = {k: a.tolerance for k in ("young_gpa", "ucs_mpa", "peak_strain", "crack_initiation_ratio")}
+    # twice the tolerance, as their seed noise asks: the lateral strain's; and BTS's, whose disc (96 spheres) has a
+    # seed sd of 8.7 % per seed at the truth (16 seeds): the fit's seeds 0-7 at the truth itself give 27.01 MPa
+    # against 25.66 over the truth's seeds 100-115 (+5.3 %), so at 3 % the truth would not meet its own target
+    tol["peak_lateral_strain"] = tol["bts_mpa"] = 2 * a.tolerance
     machine = machine_info()
     with tempfile.TemporaryDirectory() as work:
         out = recover(sp, cfg, truth, start, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),

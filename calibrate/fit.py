@@ -297,8 +297,12 @@ def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, 
 
 
 def best_check(checks: list) -> dict | None:
-    """The checked point with the lowest score (the earliest of equals), or None."""
-    return min(checks, key=lambda c: c["score"]) if checks else None
+    """The checked point with the lowest score (the earliest of equals), or None; a check that ran every judged
+    test (``measured``) before any that did not, whatever their scores (``Fitter.score`` counts a test not run as
+    one tolerance, so a check before the tension stage, without its BTS, could outrank the same point with its BTS
+    measured and missed: found on the default specimen's recovery with BTS, where the Gauss-Newton stage then
+    started from a check without BTS and stopped at once on its NaN residual)."""
+    return min(checks, key=lambda c: (not c.get("measured", True), c["score"])) if checks else None
 
 
 def initial_state(values: dict) -> FitState:
@@ -644,7 +648,8 @@ class Fitter:
         the targets ``within_tolerance`` judges (<= 1: every one met).  A run that is not quasi-static
         scores no better than 1 + its error (it cannot be the answer while a quasi-static one exists).  A judged
         target whose test did not run at the point (BTS, before the tension stage) adds 1: the point ranks by the
-        rest, below any point where every target was measured and met.  A judged target no stage aims at
+        rest, below any point where every target was measured and met (and ``best_check`` ranks it after every
+        point where the test ran).  A judged target no stage aims at
         (``JUDGED_ONLY``: the crack initiation ratio) enters the largest error while it is met; missed (or not
         defined) it adds 1 instead, as an unmeasured one does: the point is not met and ranks by the other
         targets, so that among the points that miss a ratio no stage aims at, the best on the others is returned."""
@@ -678,6 +683,7 @@ class Fitter:
         predicted by similarity from a checked run), ``converged`` from the best one."""
         score = self.score(summary, state.reachable)
         check = {"source": source, "values": dict(values), "score": score, "within": bool(score <= 1.0),
+                 "measured": not ("bts_mpa" in self._judged(state.reachable) and "bts_mpa" not in summary),
                  "quasi_static": bool(summary["quasi_static"]), "quasi_static_error": float(summary["quasi_static_error"]),
                  "speed_factor": state.speed_factor, "verified": verified,
                  "achieved": {k: self.achieved(summary, k) for k in METRICS}}
@@ -1022,6 +1028,10 @@ class Fitter:
         else:
             r0, e0 = check(centre, "Gauss-Newton 0", True)
         say("Gauss-Newton 0", r0)
+        if not math.isfinite(cost(r0)):
+            where = best["source"] if best is not None else "the current values"
+            self.log(f"Gauss-Newton stage: no step, since the centre ({where}) has no "
+                     + ", ".join(r for r, x in zip(rows, r0) if not math.isfinite(x)))
         J, fresh, mu, it = None, False, 1e-3, 0
         while not state.converged and math.isfinite(cost(r0)) and it < self.options.iterations:
             if J is None:

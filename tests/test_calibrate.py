@@ -493,6 +493,28 @@ def test_a_bts_the_strain_threshold_does_not_move_is_reported_missed(specimen, t
     assert summary["metrics"]["ucs_mpa"]["status"] == "within tolerance"
 
 
+def test_a_check_with_its_bts_ranks_before_one_without(specimen, tmp_path):
+    """Found on the default specimen's recovery with BTS (session 16): the scaling stage's checks have no BTS (its
+    test not yet run) and score 1 + the rest; the tension stage's check at the same point measured BTS 30 % low (5
+    tolerances) and scored worse, so the best check, where the Gauss-Newton stage starts and what the fit returns,
+    was one without BTS: its residual NaN, the stage stopped at once ("0 hard checks").  A check that ran every judged
+    test now ranks first; here BTS (a stand-in that only E_b moves) is 50 % low after the tension stage."""
+    from calibrate.fit import best_check
+
+    assert best_check([{"score": 5.5, "measured": False}, {"score": 6.0, "measured": True}])["score"] == 6.0
+    assert best_check([{"score": 5.5}, {"score": 6.0}])["score"] == 5.5  # checks saved before the flag: measured
+    lines = []
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=20.0), runs=4)
+    f.options.iterations, f.options.feature_runs, f.log = 2, 12, lines.append
+    f._tension = _StandInTension(f.values["youngs_modulus"], f.values["strain_threshold"], a=0.0)
+    summary, _, _ = f.run(str(tmp_path), progress=False)
+    assert not summary["converged"] and "bts_mpa" in summary["status"]
+    assert math.isfinite(summary["metrics"]["bts_mpa"]["achieved"]), summary["best_check"]
+    assert not summary["best_check"].startswith("scale run"), summary["best_check"]
+    assert any(line.startswith("Gauss-Newton 1: step") for line in lines), lines
+    assert not any("no step, since the centre" in line for line in lines)
+
+
 def test_a_bts_target_without_the_strain_threshold_is_reported_not_fitted(specimen, tmp_path):
     """BTS among the targets but the strain threshold left out of ``fit``: nothing can move it, so it is reported
     as not fitted, never 'met', and no Brazilian test is run."""
