@@ -39,7 +39,9 @@ CURVE_KEYS = ("young_gpa", "ucs_mpa", "peak_strain")
 #: at the recovery's truth (the default parameters with eps_th x 0.3, the config's 96-sphere disc, 8 seeds,
 #: ``benchmarks/bench_tension.py --point recovery-truth``): d log BTS / d log eps_th = 0.015 +- 0.035 (per seed),
 #: d log BTS / d log theta_th = 0.959 +- 0.050: the disc fails under its platens on the bending term, not by splitting
-#: at its centre, so BTS carries what UCS carries (the angle threshold) and nothing of the threshold ratio.
+#: at its centre, so BTS does not see the strain threshold.  It does tell apart points that trade theta_th against m
+#: to meet the UCS figures: at the default specimen's recovered points BTS was 15-27 % below the truth's, at the one
+#: recovered within 10 % +4.5 % (``bench_tension.py --recovered``).
 TARGET_KEYS = KEYS + ("bts_mpa",)
 FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
 
