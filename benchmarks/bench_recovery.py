@@ -18,13 +18,13 @@ check (``calibrate.recovery`` raises otherwise): a truth with a dynamic offset c
 The truth is the default parameters with the strain threshold x 0.3 (where both terms of the Kun-Herrmann measure
 act: at the default ratio the strain term is negligible in compression and no UCS figure sees the strain threshold).
 Targets: E, UCS, peak strain, the crack initiation ratio and the lateral strain at the peak (``calibrate.recovery``),
-with ``--tolerance`` (the lateral strain and BTS twice it, for their seed noise).  With ``--curve``: the truth's mean curve (its rising points on the
-gauge) is the lab curve, judged by its RMS misfit (``--curve-tolerance``, default ``--tolerance``), beside E, UCS and
+with ``--tolerance`` (the lateral strain and BTS twice it, for their seed noise).  With ``--curve``: the truth's mean
+curve (its rising points on the gauge) is the lab curve, judged by its RMS misfit (``--curve-tolerance``, default ``--tolerance``), beside E, UCS and
 peak strain, the figures a lab curve gives.  BTS (the Brazilian check of ``calibrate.tension`` on the config's disc,
 float64, about 100 s per 8 seeds) enters as a target with ``--targets ...,bts_mpa`` (every check of the fit runs it)
 or, with ``--bts``, as a prediction: the check at the truth over its seeds and at the fitted point over the fit's,
-after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.  By default the truth's seeds are the fit's own (0..K-1): the
-fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
+after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.
+By default the truth's seeds are the fit's own (0..K-1): the fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
 and whether the stage finds them, apart from seed noise.  Printed and written as ``recovery.json`` into ``--out``
 (default benchmarks/results) with the machine's load.
 """

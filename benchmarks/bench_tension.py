@@ -142,6 +142,8 @@ def main(argv=None) -> int:
 
 def recovered(args, check, one) -> int:
     """``--recovered``: BTS at each recovery result's truth (its truth seeds, once per truth) and fitted point."""
+    from calibrate.recovery import brazilian, predicted_bts
+
     truths, rows = {}, []
     for path in args.recovered:
         with open(path) as fh:
@@ -149,20 +151,19 @@ def recovered(args, check, one) -> int:
         truth = {k: float(v) for k, v in r["truth"].items()}
         key = json.dumps([truth, r["truth_seeds"]], sort_keys=True)
         if key not in truths:
-            truths[key] = check.run(truth, r["truth_seeds"])
+            truths[key] = brazilian(check, truth, r["truth_seeds"], f"the truth of {path}")
             t = truths[key]
             print(f"truth of {os.path.basename(path)}: BTS {t['bts_mpa']:.3f} +- {t['seed_spread']['bts_mpa']:.3f} MPa "
                   f"over seeds {r['truth_seeds'][0]}-{r['truth_seeds'][-1]}, {t['wall_seconds']:.0f} s", flush=True)
         t = truths[key]
         fitted = one({**truth, **{k: float(v) for k, v in r["fitted"].items()}}, f"fitted point of {os.path.basename(path)}",
                      list(range(int(r["seeds"]))))
-        err = fitted["bts_mpa"] / t["bts_mpa"] - 1.0
-        print(f"  BTS error {err * 100:+.2f} % (the recovery: {r['status']}; parameter errors "
+        bts = predicted_bts(t, fitted)
+        print(f"  BTS error {bts['relative_error'] * 100:+.2f} % (the recovery: {r['status']}; parameter errors "
               + ", ".join(f"{k} {v * 100:+.1f} %" for k, v in r["parameter_error"].items()) + ")", flush=True)
         rows.append({"file": os.path.basename(path), "n_particles": r.get("n_particles"), "status": r["status"],
                      "parameter_error": r["parameter_error"], "threshold_ratio_error": r["threshold_ratio_error"],
-                     "truth_bts_mpa": t["bts_mpa"], "truth_bts_seed_spread_mpa": t["seed_spread"]["bts_mpa"],
-                     "truth_quasi_static_error": t["quasi_static_error"], "fitted": fitted, "bts_relative_error": err})
+                     "bts": bts, "fitted": fitted})
     payload = {"benchmark": "tension_recovered", "machine": machine_info(), "rows": rows,
                "notes": "the Brazilian check (the UCS config's disc) at each recovery's truth over its truth's seeds "
                         "and at its fitted point over the fit's seeds; wall_seconds on a 2-core machine"}

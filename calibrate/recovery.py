@@ -79,16 +79,27 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
                     source="synthetic: the model's mean curve at known parameters")
 
 
-def brazilian(fitter: Fitter, values: dict, seeds, what: str) -> dict:
-    """The Brazilian check (``Fitter.tension_check``) at ``values`` over ``seeds``: its summary.  Raises ValueError for
-    ``what`` (the truth) where a member reached no peak (no BTS) or the check is not quasi-static."""
-    r = fitter.tension_check.run(values, list(seeds))
+def brazilian(check, values: dict, seeds, what: str) -> dict:
+    """The Brazilian check ``check`` (a ``calibrate.tension.TensionCheck``, as ``Fitter.tension_check``) at ``values``
+    over ``seeds``: its summary.  Raises ValueError for ``what`` (the truth) where a member reached no peak (no BTS)
+    or the check is not quasi-static."""
+    r = check.run(values, list(seeds))
     if not r["peak_reached"]:
         raise ValueError(f"the Brazilian check at {what} has no BTS: {r['status']}")
     if not r["quasi_static"]:
         raise ValueError(f"the Brazilian check at {what} is not quasi-static: its platen forces differ by "
                          f"{r['quasi_static_error'] * 100:.1f} % (issue #14 item 0: every truth run is quasi-static)")
     return r
+
+
+def predicted_bts(at_truth: dict, at_fit: dict) -> dict:
+    """The fitted point's BTS against the truth's, from their Brazilian checks' summaries (BTS not a target)."""
+    return {"target": False, "truth_mpa": at_truth["bts_mpa"], "fitted_mpa": at_fit["bts_mpa"],
+            "relative_error": at_fit["bts_mpa"] / at_truth["bts_mpa"] - 1.0,
+            "truth_seed_spread_mpa": at_truth["seed_spread"]["bts_mpa"],
+            "fitted_seed_spread_mpa": at_fit["seed_spread"]["bts_mpa"],
+            "truth_quasi_static_error": at_truth["quasi_static_error"],
+            "fitted_quasi_static_error": at_fit["quasi_static_error"]}
 
 
 def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
@@ -103,7 +114,7 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
         raise ValueError(f"the truth's ensemble is not quasi-static: {e} (issue #14 item 0: every truth run is "
                          f"quasi-static)") from e
     if "bts_mpa" in keys:
-        res.summary = Fitter._merged(res.summary, brazilian(fitter, truth, seeds, "the truth"))
+        res.summary = Fitter._merged(res.summary, brazilian(fitter.tension_check, truth, seeds, "the truth"))
     s = res.summary
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
@@ -159,13 +170,8 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
                         "fitted_seed_spread_mpa": m.get("seed_spread")}
     elif bts_check:
         t0 = time.perf_counter()
-        at_truth = brazilian(f, truth, truth_seeds, "the truth")
-        at_fit = f.tension_check.run({**truth, **fitted}, f.seeds())
-        extra["bts"] = {"target": False, "truth_mpa": at_truth["bts_mpa"], "fitted_mpa": at_fit["bts_mpa"],
-                        "relative_error": at_fit["bts_mpa"] / at_truth["bts_mpa"] - 1.0,
-                        "truth_seed_spread_mpa": at_truth["seed_spread"]["bts_mpa"],
-                        "fitted_seed_spread_mpa": at_fit["seed_spread"]["bts_mpa"],
-                        "fitted_quasi_static_error": at_fit["quasi_static_error"],
+        at_truth = brazilian(f.tension_check, truth, truth_seeds, "the truth")
+        extra["bts"] = {**predicted_bts(at_truth, f.tension_check.run({**truth, **fitted}, f.seeds())),
                         "wall_seconds": time.perf_counter() - t0}
     if uncertainty:
         extra |= {"identifiable": {k: params[k].get("identifiable") for k in FITTED},
