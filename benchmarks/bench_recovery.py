@@ -24,9 +24,12 @@ peak strain, the figures a lab curve gives.  BTS (the Brazilian check of ``calib
 float64, about 100 s per 8 seeds) enters as a target with ``--targets ...,bts_mpa`` (every check of the fit runs it)
 or, with ``--bts``, as a prediction: the check at the truth over its seeds and at the fitted point over the fit's,
 after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.
-By default the truth's seeds are the fit's own (0..K-1): the fit's model can then meet the targets exactly, and what is measured is whether the targets determine the parameters
-and whether the stage finds them, apart from seed noise.  Printed and written as ``recovery.json`` into ``--out``
-(default benchmarks/results) with the machine's load.
+By default the truth's seeds are the fit's own (0..K-1): the fit's model can then meet the targets exactly, and what
+is measured is whether the targets determine the parameters and whether the stage finds them, apart from seed noise.
+After the fit (not with ``--tiny``) the fit's own check at the truth over the fit's seeds gives the noise floor: the
+truth's figures on the fit's seeds against the targets and their cost (``at_truth``), beside the fitted point's
+(``fitted_misfit``).  Printed and written as ``recovery.json`` into ``--out`` (default benchmarks/results) with the
+machine's load.
 """
 from __future__ import annotations
 
@@ -118,7 +121,7 @@ def main(argv=None):
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
                       iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
                       curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance, keys=keys,
-                      bts_check=a.bts)
+                      bts_check=a.bts, truth_check=not a.tiny)
     out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
     for k, e in out["parameter_error"].items():
         ident = out.get("identifiable", {}).get(k)
@@ -137,6 +140,14 @@ def main(argv=None):
         print(f"{'BTS' + ('' if b['target'] else ' (predicted, not a target)'):<24} truth {b['truth_mpa']:.4g} MPa "
               f"(seed sd {b['truth_seed_spread_mpa']:.3g})  fitted point {b['fitted_mpa']:.4g} MPa  error "
               f"{b['relative_error'] * 100:+.2f} %")
+    fm = out["fitted_misfit"]
+    print(f"cost (sum of squared misfits in tolerances) at the fitted point {fm['cost']:.3g}")
+    if "at_truth" in out:
+        t = out["at_truth"]
+        print("the fit's own check at the truth (its seeds, the noise floor): "
+              + ", ".join(f"{k} {e * 100:+.2f} %" for k, e in t["relative_error"].items())
+              + (f", curve {t['curve_rms_fraction'] * 100:.2f} %" if "curve_rms_fraction" in t else "")
+              + f"; cost {t['cost']:.3g}" + ("" if t["within"] else " (the truth itself misses a tolerance)"))
     print(f"{out['status']}; {out['checks']} checks, {out['member_runs']} member runs, {out['wall_seconds']:.0f} s "
           f"(load {machine['load_avg_1min']:.2f} before)")
     name = "recovery_tiny" if a.tiny else ("recovery" if a.truth_seeds == 0 and k_truth == seeds else

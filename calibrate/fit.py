@@ -104,7 +104,9 @@ SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crac
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
-# the least |d log BTS / d log strain_threshold| the tension stage steps on (below it BTS is set by something else)
+# the least |d log BTS / d log strain_threshold - d log UCS / d log strain_threshold| the tension stage steps on (below
+# it the two tests see the thresholds alike and do not determine them; d log BTS / d log eps_th alone without a UCS
+# target)
 MIN_TENSION_SLOPE = 0.1
 #: where a lab curve is compared with the simulated mean curve: these fractions of the lab's peak strain, on its rising
 #: branch.  The post-peak is left out: on the gauge (the default strain measure) the simulated strain unloads after the
@@ -436,6 +438,7 @@ class Fitter:
         self._tension_stage = False  # set by the tension stage (and a resume past it): checks include BTS
         self._tension_counted = set()  # the Brazilian checks counted in the fit's cost (each once)
         self.tension_slope = None  # d log BTS / d log strain_threshold as the tension stage measured it
+        self.tension_ucs_slope = None  # and d log UCS / d log strain_threshold, at the same step
 
     @property
     def values(self) -> dict:
@@ -897,56 +900,101 @@ class Fitter:
 
     # ------------------------------------------------------------ stage 2b: tension
     def fit_tension(self, state: FitState) -> FitState:
-        """Stage 2b (a BTS target): the strain threshold for the Brazilian tensile strength, E_b and the angle
-        threshold kept from the scaling stage's best check (UCS does not move with the strain threshold:
-        d log UCS / d log eps_th = 0.006 against 0.84 for the angle threshold, measured at the main job's point;
-        the scaling stage scales the angle threshold alone when BTS is a target).  Secant steps in log eps_th on
-        the Brazilian check (``tension_runs`` at most; the first assumes BTS ~ eps_th), then the UCS check at
-        the point found, which carries the BTS: the next state."""
+        """Stage 2b (a BTS target): the two thresholds for BTS and UCS together, E_b kept from the scaling stage's best
+        check (which met E and UCS with the angle threshold alone).  Newton steps in the logs of (eps_th, theta_th) on
+        (log BTS / target, log UCS / target), each point's UCS check carrying its Brazilian check (``tension_runs`` of
+        them at most).  The first step moves the strain threshold alone and assumes BTS ~ eps_th; it measures both
+        tests' slope in eps_th, and the threshold scaling gives the angle threshold's (both thresholds x k =>
+        every strength x k, exact for a linear network: d log F / d log theta_th = 1 - d log F / d log eps_th; Broyden
+        updates learn the rest).  The two tests then determine the thresholds as far as their slopes in eps_th differ
+        (the Jacobian's determinant is their difference): where they move alike (|difference| < MIN_TENSION_SLOPE;
+        measured at the main job's point: d log BTS / d log eps_th = 0.000, UCS 0.006, the small disc crushing under
+        its platens on the bending term) the stage stops and keeps the scaling stage's point.  Where the strain term
+        acts in compression (measured at the recovery's truth: UCS 0.49, BTS 0.015) BTS fixes the angle threshold and
+        UCS the strain threshold.  Without a UCS target or with the angle threshold not fitted, secant steps in the
+        strain threshold alone on BTS.  The next state, at the stage's best point."""
         state = state._replace(stage="tension")
         self._tension_stage = True
         if "bts_mpa" not in self._judged(state.reachable):
             return state
         best = best_check(state.checks)
-        values = dict(best["values"]) if best is not None else dict(state.values)
-        target = self.targets.bts_mpa
-        x_prev = r_prev = None
-        slope = 1.0
-        start = dict(values)
+        start = dict(best["values"]) if best is not None else dict(state.values)
+        if best is not None:
+            state = state._replace(speed_factor=best["speed_factor"])
+        ucs_t = self.scale_targets()[1]
+        joint = ucs_t is not None and "angle_threshold" in self.options.fit
+        names = ("strain_threshold", "angle_threshold") if joint else ("strain_threshold",)
+        keys = ("bts_mpa", "ucs_mpa") if joint else ("bts_mpa",)
+        goals = np.array([self.targets.bts_mpa, ucs_t][:len(keys)])
+        scale = np.array([_residual_scale(self.targets, k) for k in keys])
+        jac = np.eye(len(names))  # BTS ~ eps_th, UCS ~ theta_th: the main job's picture, until measured
+        values, x_prev, r_prev, tried = start, None, None, []
         for n in range(max(1, self.options.tension_runs)):
+            label = f"tension run {n + 1}"
             t = self.tension_run(values)
             n_new = self._count_tension(values)
             state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
             if not (math.isfinite(t["bts_mpa"]) and t["bts_mpa"] > 0):
                 # a disc cut off before its peak (calibrate.tension: no peak, no BTS) gives nothing to step on
-                self.log(f"tension run {n + 1}: no BTS (the Brazilian disc reached no peak within its step budget); "
-                         f"the scaling stage's point is kept")
-                values = start
+                self.log(f"{label}: no BTS (the Brazilian disc reached no peak within its step budget); the scaling "
+                         f"stage's point is kept")
                 break
-            r, x = math.log(t["bts_mpa"] / target), math.log(values["strain_threshold"])
-            self.log(f"tension run {n + 1}: BTS = {t['bts_mpa']:.2f} MPa (target {target:g}) at strain threshold "
-                     f"{values['strain_threshold']:.4g}, Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
-            if self._within("bts_mpa", t["bts_mpa"], target) or n + 1 == self.options.tension_runs:
+            state, res = self._check_at(state, values, f"{label}: UCS and BTS")
+            s = res.summary
+            got = np.array([s[k] for k in keys], np.float64)
+            if not np.all(np.isfinite(got) & (got > 0)):
                 break
-            if x_prev is not None and x != x_prev:
-                measured = (r - r_prev) / (x - x_prev)
-                if abs(measured) < MIN_TENSION_SLOPE:
-                    # measured at the main job's point: d log BTS / d log eps_th = 0.000, 1.01 for the angle threshold
-                    # (the small disc crushes under the platens on the bending term instead of splitting): no step
-                    # in the strain threshold can meet BTS; said, and the scaling stage's point kept
-                    self.tension_slope = float(measured)
-                    self.log(f"BTS does not move with the strain threshold here (d log BTS / d log strain_threshold = "
-                             f"{measured:.3f}): the BTS target cannot be met by it; the scaling stage's point is kept")
-                    values = start
+            r, x = np.log(got / goals), np.array([math.log(values[k]) for k in names])
+            tried.append((float(np.sum((r / scale) ** 2)), values))
+            self.log(f"{label}: BTS = {got[0]:.2f} MPa (target {goals[0]:g})"
+                     + (f", UCS = {got[1]:.1f} MPa (target {goals[1]:g})" if joint else "")
+                     + " at " + ", ".join(f"{k} {values[k]:.4g}" for k in names)
+                     + f"; Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
+            if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
+                break
+            if x_prev is not None:
+                dx, dr = x - x_prev, r - r_prev
+                if dx @ dx > 0:
+                    jac = jac + np.outer(dr - jac @ dx, dx) / (dx @ dx)
+                if n == 1:  # the first step moved eps_th alone: its column measured, theta_th's by threshold scaling
+                    self.tension_slope = float(jac[0, 0])
+                    if joint:
+                        self.tension_ucs_slope = float(jac[1, 0])
+                        jac[:, 1] = 1.0 - jac[:, 0]
+                    det = float(np.linalg.det(jac))  # with the scaling, d log BTS / d log eps_th - UCS's
+                    if abs(det) < MIN_TENSION_SLOPE:
+                        self.log(f"BTS does not move with the strain threshold here (d log BTS / d log strain_threshold "
+                                 f"= {jac[0, 0]:.3f}" + (f"; UCS {jac[1, 0]:.3f}: the two tests move alike, so together "
+                                                         f"they do not determine the two thresholds" if joint else "")
+                                 + "): the BTS target cannot be met by it; the scaling stage's point is kept")
+                        tried = []
+                        break
+            if x_prev is None:  # the first step: the strain threshold alone, BTS ~ eps_th assumed
+                step = np.zeros(len(names))
+                step[0] = -r[0] / jac[0, 0]
+            else:
+                try:
+                    step = -np.linalg.solve(jac, r)
+                except np.linalg.LinAlgError:
                     break
-                slope = float(np.clip(measured, MIN_TENSION_SLOPE, 3.0))
-                self.tension_slope = float(measured)
+            step *= min(1.0, 1.0 / max(float(np.max(np.abs(step))), 1e-300))  # at most a factor e, direction kept
             x_prev, r_prev = x, r
-            values = dict(values, strain_threshold=float(np.clip(math.exp(x - np.clip(r / slope, -1.0, 1.0)),
-                                                                *BOUNDS["strain_threshold"])))
-        state = state._replace(values=values, speed_factor=best["speed_factor"] if best is not None else state.speed_factor)
-        state, _ = self._hard(state, values, f"tension run {n + 1}: UCS and BTS")
-        return state
+            values = dict(values, **{k: float(np.clip(math.exp(xi + d), *BOUNDS[k])) for k, xi, d in zip(names, x, step)})
+        values = min(tried, key=lambda c: c[0])[1] if tried else start
+        return state._replace(values=dict(values))
+
+    def _check_at(self, state: FitState, values: dict, source: str):
+        """``_hard`` at ``values``, except that where this fit has a verified check at ``values`` and the current platen
+        speed its UCS run is read back (not run, nor counted, again) and only the tests that join it from here on
+        (the Brazilian check) are run and counted: (next state, result)."""
+        factor = state.speed_factor
+        if not any(c["verified"] and c["values"] == values and c["speed_factor"] == factor for c in state.checks):
+            return self._hard(state, values, source)
+        res = self.hard_run(values, factor)
+        n = self._count_tension(values)
+        state = state._replace(simulations=state.simulations + n, forward_equivalents=state.forward_equivalents + n)
+        self._results[source] = res
+        return self._add_check(state, values, res.summary, source), res
 
     # ------------------------------------------------------------ stage 3 (summary targets): Gauss-Newton
     def feature_targets(self, reachable=None) -> list:
@@ -1586,6 +1634,8 @@ class Fitter:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
             if key == "bts_mpa" and self.tension_slope is not None:
                 entry["d_log_bts_d_log_strain_threshold"] = self.tension_slope  # as the tension stage measured it
+                if self.tension_ucs_slope is not None:
+                    entry["d_log_ucs_d_log_strain_threshold"] = self.tension_ucs_slope
             if key in JUDGED_ONLY and target is not None:
                 entry["fitted_by"] = ("the Gauss-Newton stage only (summary targets; E_b leaves it unchanged, the "
                                       "scaling stage sets the angle threshold by UCS, the gradient loss has no term "

@@ -477,6 +477,59 @@ def test_a_bts_target_is_met_by_the_strain_threshold(specimen, tmp_path):
     assert all(params[n]["identifiable"] for n in ("youngs_modulus", "strain_threshold", "angle_threshold"))
 
 
+class _BothThresholds(_StandIn):
+    """UCS in closed form where both terms of the breakage measure act: UCS = c E_b (eps_th / s0)^0.5 (theta_th / t0)^0.5,
+    the exponents summing to 1 as threshold scaling says (measured at the recovery's truth: 0.49 and 0.59)."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        k = (values["strain_threshold"] / fitter.e_th0) ** 0.5 * (values["angle_threshold"] / t0) ** 0.5
+        self.summary.update(ucs_mpa=100.0 * self.summary["young_gpa"] / 40.0 * k, crack_initiation_mpa=40.0 * k)
+
+
+class _CrushingDisc(_StandInTension):
+    """The Brazilian check of a disc that crushes under its platens (as measured at the recovery's truth: d log BTS /
+    d log theta_th = 0.96, eps_th 0.015): BTS = 8 MPa x (E_b / e0) x theta_th / t0, the strain threshold unseen."""
+
+    def __init__(self, e0, t0):
+        super().__init__(e0, None, a=0.0)
+        self.t0 = t0
+
+    def run(self, values, seeds, speed_factor=1.0):
+        self.calls += 1
+        bts = 8.0 * values["youngs_modulus"] / self.e0 * values["angle_threshold"] / self.t0
+        return {"bts_mpa": bts, "quasi_static": True, "quasi_static_error": 0.01, "seeds": list(seeds)}
+
+
+def test_bts_and_ucs_together_set_both_thresholds_where_ucs_sees_the_strain_threshold(specimen, tmp_path):
+    """Found on the default specimen's recovery with BTS (session 17): where the strain term acts in compression, UCS
+    moves with both thresholds while the crushing disc's BTS sees the angle threshold alone.  From the strain threshold
+    x 2 the scalings meet UCS by halving the angle threshold, which leaves BTS 50 % low; stepping the strain threshold
+    alone on BTS (the stage before) measured a slope of 0 and gave up.  The stage now measures both tests' slopes in
+    eps_th on its first step, takes the angle threshold's from threshold scaling, and Newton steps on (BTS, UCS) land
+    on the truth (the power laws are exact in logs)."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
+                             tolerance={"young_gpa": 0.005, "ucs_mpa": 0.005, "bts_mpa": 0.005})
+    lines = []
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_BothThresholds)
+    f.log = lines.append
+    truth = dict(f.values)
+    f.e_th0 = truth["strain_threshold"]
+    f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
+    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert summary["converged"], summary["status"]
+    for k in ("youngs_modulus", "strain_threshold", "angle_threshold"):
+        assert params[k]["value"] == pytest.approx(truth[k], rel=1e-3), k
+    bts = summary["metrics"]["bts_mpa"]
+    assert bts["d_log_bts_d_log_strain_threshold"] == pytest.approx(0.0, abs=1e-9)
+    assert bts["d_log_ucs_d_log_strain_threshold"] == pytest.approx(0.5, rel=1e-6)
+    # the scalings: UCS ~ (2 theta_th / t0)^0.5 met at theta_th / 2, BTS half its target; then the strain threshold x 2
+    # (BTS ~ eps_th assumed), and the Newton step to eps_th / 4 shortened to a factor e, then the truth
+    assert any(line.startswith("tension run 1: BTS = 4.00 MPa (target 8), UCS = 100.0 MPa") for line in lines), lines
+    assert f._tension.calls == 4, lines
+
+
 def test_a_bts_the_strain_threshold_does_not_move_is_reported_missed(specimen, tmp_path):
     """As measured on the small disc (d log BTS / d log eps_th = 0.000): the tension stage measures the slope after
     one step, stops, keeps the scaling stage's point, and the fit says BTS is missed (exit code 4's status) with the
@@ -981,3 +1034,29 @@ def test_a_recovery_takes_the_truth_bts_from_the_brazilian_check_of_its_seeds(me
             recovery.synthetic_targets(probe, truth, seeds=range(2), keys=("ucs_mpa", "bts_mpa"))
     with pytest.raises(ValueError, match="not poisson"):
         recovery.synthetic_targets(probe, truth, seeds=range(2), keys=("ucs_mpa", "poisson"))
+
+
+def test_a_recovery_measures_its_noise_floor_as_the_gauss_newton_stage_does(medium, monkeypatch):
+    """``calibrate.recovery.at_truth``: the fit's own check at the truth (its seeds), its figures' errors against the
+    targets and their cost as the Gauss-Newton stage counts it (``Fitter.residuals``: log misfit over the residual
+    scale), and whether the truth itself meets the tolerances (``Fitter.score``)."""
+    import calibrate.recovery as recovery
+
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, peak_strain=3.0e-3,
+                             tolerance={"young_gpa": 0.03, "ucs_mpa": 0.03, "peak_strain": 0.06})
+    f = Fitter(targets, config=FIT, specimen=medium, options=FitOptions(fit=recovery.FITTED), log=lambda *a: None)
+    at = {"young_gpa": 51.0, "young_tangent_gpa": 51.0, "young_secant_gpa": 51.0, "ucs_mpa": 140.0,
+          "peak_strain": 3.3e-3, "quasi_static": True, "quasi_static_error": 0.01, "peak_reached": True}
+    runs = []
+    monkeypatch.setattr(f, "hard_run", lambda values, speed_factor=1.0: runs.append(dict(values)) or _Figures(at))
+    truth = recovery.config_values(medium, FIT, strain_threshold=0.3)
+    keys = ("young_gpa", "ucs_mpa", "peak_strain")
+    out = recovery.at_truth(f, truth, keys)
+    assert runs == [truth]
+    r = f.residuals(at, keys)
+    assert out["cost"] == pytest.approx(float(r @ r))
+    assert out["in_tolerances"]["ucs_mpa"] == pytest.approx(math.log(140.0 / 150.0) / 0.03)
+    assert out["relative_error"]["peak_strain"] == pytest.approx(0.1)
+    assert out["within"] is False  # UCS 6.7 % low against 3 %
+    at.update(ucs_mpa=151.0, peak_strain=3.1e-3)
+    assert recovery.at_truth(f, truth, keys)["within"] is True
