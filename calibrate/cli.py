@@ -262,8 +262,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "(1: one seed, as before; the cost grows as K / cores)")
     f.add_argument("--threads", type=_positive_int, default=None,
                    help="seeds run at once (default: one per core; the results do not depend on it)")
-    f.add_argument("--tension-runs", type=_positive_int, default=4,
-                   help="Brazilian checks at most for a BTS target (bts_mpa; the strain threshold; default 4)")
+    f.add_argument("--tension-runs", type=_positive_int, default=6,
+                   help="Brazilian checks at most for a BTS target (bts_mpa: both thresholds, for BTS and UCS together; "
+                        "its start, up to two steps in the strain threshold alone, then Newton steps; default 6)")
     f.add_argument("--no-uncertainty", action="store_true",
                    help="skip the sensitivity matrix and the parameters' standard deviations at the end (saves two "
                    "hard checks per fitted threshold: the central differences at e^+-0.1)")

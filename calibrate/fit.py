@@ -147,7 +147,9 @@ class FitOptions:
     # after the fit: the sensitivity matrix and the Laplace covariance at the best check (calibrate.sensitivity;
     # one hard check per fitted threshold / Weibull parameter)
     uncertainty: bool = True
-    tension_runs: int = 4  # Brazilian checks at most for the strain threshold (a BTS target; calibrate.tension)
+    # Brazilian checks at most for a BTS target (calibrate.tension), each with its UCS check: the tension stage's start,
+    # its steps in the strain threshold alone (up to two, one on each side) and its Newton steps in both thresholds
+    tension_runs: int = 6
     # what fits the targets the scalings leave (stage 3): "gauss-newton" on the seed mean (summary targets and a lab
     # curve's points), "gradient" (Adam through the run: its derivative is wrong past crack initiation), or "auto"
     # (Gauss-Newton)
@@ -929,6 +931,7 @@ class Fitter:
         scale = np.array([_residual_scale(self.targets, k) for k in keys])
         jac = np.eye(len(names))  # BTS ~ eps_th, UCS ~ theta_th: the main job's picture, until measured
         values, x_prev, r_prev, tried = start, None, None, []
+        probes, measured = [], False  # the first steps, in eps_th alone from the start (log); the column measured
         for n in range(max(1, self.options.tension_runs)):
             label = f"tension run {n + 1}"
             t = self.tension_run(values)
@@ -952,32 +955,47 @@ class Fitter:
                      + f"; Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
             if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
                 break
-            if x_prev is not None:
+            if x_prev is not None and measured:
                 dx, dr = x - x_prev, r - r_prev
-                if dx @ dx > 0:
+                if dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken
                     jac = jac + np.outer(dr - jac @ dx, dx) / (dx @ dx)
-                if n == 1:  # the first step moved eps_th alone: its column measured, theta_th's by threshold scaling
-                    self.tension_slope = float(jac[0, 0])
-                    if joint:
-                        self.tension_ucs_slope = float(jac[1, 0])
-                        jac[:, 1] = 1.0 - jac[:, 0]
-                    det = float(np.linalg.det(jac))  # with the scaling, d log BTS / d log eps_th - UCS's
-                    if abs(det) < MIN_TENSION_SLOPE:
-                        self.log(f"BTS does not move with the strain threshold here (d log BTS / d log strain_threshold "
-                                 f"= {jac[0, 0]:.3f}" + (f"; UCS {jac[1, 0]:.3f}: the two tests move alike, so together "
-                                                         f"they do not determine the two thresholds" if joint else "")
-                                 + "): the BTS target cannot be met by it; the scaling stage's point is kept")
-                        tried = []
-                        break
+            elif x_prev is not None:  # a step in eps_th alone from the start: its column measured from this pair
+                moved = x[0] - x_prev[0]  # 0 where a bound stopped it: nothing measured
+                jac[:, 0] = (r - r_prev) / moved if moved != 0 else math.nan
+                self.tension_slope = float(jac[0, 0])
+                if joint:  # theta_th's column by threshold scaling
+                    self.tension_ucs_slope = float(jac[1, 0])
+                    jac[:, 1] = 1.0 - jac[:, 0]
+                det = float(np.linalg.det(jac))  # with the scaling, d log BTS / d log eps_th - UCS's
+                said = (f"d log BTS / d log strain_threshold = {jac[0, 0]:.3f}"
+                        + (f", d log UCS / d log strain_threshold = {jac[1, 0]:.3f}" if joint else ""))
+                if abs(det) >= MIN_TENSION_SLOPE:
+                    measured = True
+                elif len(probes) == 1 and n + 2 < self.options.tension_runs:
+                    # measured on the default specimen from the recovery's start (eps_th x 2): UCS's slope 0.033 on
+                    # the way up, 0.49 at the truth (the strain term switching on below): the other side is tried
+                    self.log(f"{label}: {said} on the way {'up' if probes[0] > 0 else 'down'}; the other side tried")
+                    probes.append(-probes[0])
+                    values = dict(start, strain_threshold=float(np.clip(start["strain_threshold"] * math.exp(-probes[0]),
+                                                                        *BOUNDS["strain_threshold"])))
+                    continue
+                else:
+                    self.log(f"BTS does not move with the strain threshold here ({said}"
+                             + (": the two tests move alike, so together they do not determine the two thresholds"
+                                if joint else "") + "): the BTS target cannot be met by it; the scaling stage's point "
+                             "is kept")
+                    tried = []
+                    break
             if x_prev is None:  # the first step: the strain threshold alone, BTS ~ eps_th assumed
                 step = np.zeros(len(names))
-                step[0] = -r[0] / jac[0, 0]
+                step[0] = float(np.clip(-r[0] / jac[0, 0], -1.0, 1.0))
+                probes.append(step[0])
             else:
                 try:
                     step = -np.linalg.solve(jac, r)
                 except np.linalg.LinAlgError:
                     break
-            step *= min(1.0, 1.0 / max(float(np.max(np.abs(step))), 1e-300))  # at most a factor e, direction kept
+                step *= min(1.0, 1.0 / max(float(np.max(np.abs(step))), 1e-300))  # at most a factor e, direction kept
             x_prev, r_prev = x, r
             values = dict(values, **{k: float(np.clip(math.exp(xi + d), *BOUNDS[k])) for k, xi, d in zip(names, x, step)})
         values = min(tried, key=lambda c: c[0])[1] if tried else start

@@ -530,6 +530,39 @@ def test_bts_and_ucs_together_set_both_thresholds_where_ucs_sees_the_strain_thre
     assert f._tension.calls == 4, lines
 
 
+class _StrainTermBelow(_StandIn):
+    """UCS whose strain term acts only below 1.5 x the truth's strain threshold s0 (as measured on the default specimen:
+    d log UCS / d log eps_th 0.49 at the truth, 0.033 at 2 s0 and above): UCS = c E_b (theta_th / t0)^0.5
+    (min(eps_th, 1.5 s0) / s0)^0.5."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        k = (min(values["strain_threshold"], 1.5 * fitter.e_th0) / fitter.e_th0) ** 0.5 * (values["angle_threshold"] / t0) ** 0.5
+        self.summary.update(ucs_mpa=100.0 * self.summary["young_gpa"] / 40.0 * k, crack_initiation_mpa=40.0 * k)
+
+
+def test_the_tension_stage_tries_the_other_side_where_the_strain_term_is_off(specimen, tmp_path):
+    """From eps_th x 2, where UCS no longer sees the strain threshold: the first step (up, BTS ~ eps_th assumed) finds
+    both tests flat in eps_th; the stage then tries the other side, where UCS does see it, and its Newton steps meet
+    E, UCS and BTS (the stage before gave up on one side)."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
+                             tolerance={"young_gpa": 0.03, "ucs_mpa": 0.03, "bts_mpa": 0.03})  # the recovery's
+    lines = []
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_StrainTermBelow)
+    f.log = lines.append
+    truth = dict(f.values)
+    f.e_th0 = truth["strain_threshold"]
+    f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
+    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert any("on the way up; the other side tried" in line for line in lines), lines
+    assert summary["converged"], (summary["status"], lines)
+    # BTS sets theta_th exactly; UCS then needs min(eps_th, 1.5 s0) = s0, within twice UCS's tolerance (UCS ~ eps_th^0.5)
+    assert params["angle_threshold"]["value"] == pytest.approx(truth["angle_threshold"], rel=0.01)
+    assert params["strain_threshold"]["value"] == pytest.approx(truth["strain_threshold"], rel=0.06)
+    assert f._tension.calls <= f.options.tension_runs
+
+
 def test_a_bts_the_strain_threshold_does_not_move_is_reported_missed(specimen, tmp_path):
     """As measured on the small disc (d log BTS / d log eps_th = 0.000): the tension stage measures the slope after
     one step, stops, keeps the scaling stage's point, and the fit says BTS is missed (exit code 4's status) with the
