@@ -99,6 +99,9 @@ def _cmd_fit(args) -> int:
         achieved = "-" if m["achieved"] is None else f"{m['achieved']:.4g}"
         sd = f"{m['seed_spread']:9.3g}" if m.get("seed_spread") is not None else " " * 9
         print(f"{k:<12} {m['target']:>10.4g} {achieved:>10} {err:>8} {sd}  {m.get('status', '')}")
+    for k, m in summary["metrics"].items():
+        if m.get("seed_noise") is not None:
+            print(f"note: {k}: {m['seed_noise']['note']}")
     print(f"{summary['iterations']} iterations, {summary['simulations']} simulations, "
           f"{summary['forward_equivalents']} forward-run equivalents, {summary['wall_seconds']:.0f} s, "
           f"best of {len(summary['checks'])} hard checks: {summary['best_check']}")

@@ -180,6 +180,23 @@ def _residual_scale(targets, key) -> float:
     return _tolerance(targets, key) / math.sqrt(_weight(targets, key))
 
 
+def seeds_for_tolerance(spread: float, seeds: int, achieved: float, tolerance: float) -> dict | None:
+    """Where the seeds' standard error of a seed-mean figure, ``spread`` / sqrt(``seeds``) relative to ``achieved``,
+    exceeds its relative ``tolerance``: {"standard_error_relative", "seeds_needed" (the fewest seeds whose standard
+    error, at this spread, is within the tolerance), "note"}; None where it does not (or with one seed).  A fit that
+    meets such a tolerance fits the noise of its seeds' draws, not the model."""
+    if seeds < 2 or not (math.isfinite(spread) and math.isfinite(achieved) and achieved != 0 and tolerance > 0):
+        return None
+    rel = spread / math.sqrt(seeds) / abs(achieved)
+    if rel <= tolerance:
+        return None
+    needed = math.ceil((spread / abs(achieved) / tolerance) ** 2)
+    return {"standard_error_relative": rel, "seeds_needed": needed,
+            "note": f"the seeds' standard error of this mean is {rel * 100:.1f} % of it, above its tolerance "
+                    f"({tolerance * 100:g} %): meeting it fits the draws of these {seeds} seeds; --seeds {needed} "
+                    f"would bring the standard error within it"}
+
+
 def _weighted_slope(x, y, w):
     sw = jnp.sum(w)
     mx, my = jnp.sum(w * x) / sw, jnp.sum(w * y) / sw
@@ -931,7 +948,8 @@ class Fitter:
         scale = np.array([_residual_scale(self.targets, k) for k in keys])
         jac = np.eye(len(names))  # BTS ~ eps_th, UCS ~ theta_th: the main job's picture, until measured
         values, x_prev, r_prev, tried = start, None, None, []
-        probes, measured = [], False  # the first steps, in eps_th alone from the start (log); the column measured
+        probes, measured = [], False  # the steps from the start that measure the Jacobian (log); whether one has
+        x_start = r_start = None
         for n in range(max(1, self.options.tension_runs)):
             label = f"tension run {n + 1}"
             t = self.tension_run(values)
@@ -955,29 +973,35 @@ class Fitter:
                      + f"; Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
             if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
                 break
-            if x_prev is not None and measured:
+            if measured:
                 dx, dr = x - x_prev, r - r_prev
                 if dx @ dx > 0:  # Broyden: the Jacobian learns from the step taken
                     jac = jac + np.outer(dr - jac @ dx, dx) / (dx @ dx)
-            elif x_prev is not None:  # a step in eps_th alone from the start: its column measured from this pair
-                moved = x[0] - x_prev[0]  # 0 where a bound stopped it: nothing measured
-                jac[:, 0] = (r - r_prev) / moved if moved != 0 else math.nan
+            elif probes:  # a probe from the start: the Jacobian from it and (joint) threshold scaling
+                jac = self._tension_jacobian(x - x_start, r - r_start, joint)
                 self.tension_slope = float(jac[0, 0])
-                if joint:  # theta_th's column by threshold scaling
+                if joint:
                     self.tension_ucs_slope = float(jac[1, 0])
-                    jac[:, 1] = 1.0 - jac[:, 0]
-                det = float(np.linalg.det(jac))  # with the scaling, d log BTS / d log eps_th - UCS's
+                det = float(np.linalg.det(jac))  # joint: d log BTS / d log eps_th - UCS's
                 said = (f"d log BTS / d log strain_threshold = {jac[0, 0]:.3f}"
                         + (f", d log UCS / d log strain_threshold = {jac[1, 0]:.3f}" if joint else ""))
                 if abs(det) >= MIN_TENSION_SLOPE:
                     measured = True
-                elif len(probes) == 1 and n + 2 < self.options.tension_runs:
-                    # measured on the default specimen from the recovery's start (eps_th x 2): UCS's slope 0.033 on
-                    # the way up, 0.49 at the truth (the strain term switching on below): the other side is tried
-                    self.log(f"{label}: {said} on the way {'up' if probes[0] > 0 else 'down'}; the other side tried")
-                    probes.append(-probes[0])
-                    values = dict(start, strain_threshold=float(np.clip(start["strain_threshold"] * math.exp(-probes[0]),
-                                                                        *BOUNDS["strain_threshold"])))
+                elif joint and len(probes) < 3 and n + 2 < self.options.tension_runs:
+                    # measured on the default specimen from the recovery's start (eps_th x 2, after the scalings
+                    # theta_th / eps_th 4x below the truth's): UCS's slope in eps_th 0.033 with eps_th x 1.43 and 0.045
+                    # with eps_th / 1.43, 0.49 at the truth: the strain term acts in compression only near the truth's
+                    # ratio.  So the ratio is searched the other way, by e, then e^2: the angle threshold scaled for
+                    # BTS (flat in eps_th, by threshold scaling BTS ~ theta_th), the strain threshold with it and by
+                    # the ratio's step
+                    turn = math.copysign(float(len(probes)), probes[0][0])  # the first probe moved the ratio by -d_eps
+                    k = float(np.clip(-r_start[0], -1.0, 1.0))
+                    d = np.array([k - turn, k])
+                    probes.append(d)
+                    self.log(f"{label}: {said}; the thresholds' ratio tried {'higher' if turn > 0 else 'lower'} by "
+                             f"x{math.exp(abs(turn)):.3g}, both thresholds x{math.exp(k):.3g} for BTS")
+                    values = dict(start, **{nm: float(np.clip(start[nm] * math.exp(di), *BOUNDS[nm]))
+                                            for nm, di in zip(names, d)})
                     continue
                 else:
                     self.log(f"BTS does not move with the strain threshold here ({said}"
@@ -986,10 +1010,11 @@ class Fitter:
                              "is kept")
                     tried = []
                     break
-            if x_prev is None:  # the first step: the strain threshold alone, BTS ~ eps_th assumed
+            if not probes:  # the first probe: the strain threshold alone, BTS ~ eps_th assumed
                 step = np.zeros(len(names))
-                step[0] = float(np.clip(-r[0] / jac[0, 0], -1.0, 1.0))
-                probes.append(step[0])
+                step[0] = float(np.clip(-r[0], -1.0, 1.0))
+                probes.append(step)
+                x_start, r_start = x, r
             else:
                 try:
                     step = -np.linalg.solve(jac, r)
@@ -1000,6 +1025,19 @@ class Fitter:
             values = dict(values, **{k: float(np.clip(math.exp(xi + d), *BOUNDS[k])) for k, xi, d in zip(names, x, step)})
         values = min(tried, key=lambda c: c[0])[1] if tried else start
         return state._replace(values=dict(values))
+
+    @staticmethod
+    def _tension_jacobian(d: np.ndarray, dr: np.ndarray, joint: bool) -> np.ndarray:
+        """The tension stage's Jacobian d (log BTS, log UCS) / d (log eps_th, log theta_th) from one probe, the log step
+        ``d`` and the residuals' change ``dr``, and threshold scaling (both thresholds x e^t => both strengths x e^t:
+        J (1, 1) = (1, 1)); without ``joint`` d log BTS / d log eps_th alone.  NaN where the probe does not tell."""
+        if not joint:
+            return np.array([[dr[0] / d[0] if d[0] != 0 else math.nan]])
+        u = np.ones(2)
+        basis = np.column_stack([u, d])
+        if abs(np.linalg.det(basis)) < 1e-12:  # a step along the scaling itself (or none): nothing measured
+            return np.full((2, 2), math.nan)
+        return np.column_stack([u, dr]) @ np.linalg.inv(basis)
 
     def _check_at(self, state: FitState, values: dict, source: str):
         """``_hard`` at ``values``, except that where this fit has a verified check at ``values`` and the current platen
@@ -1640,6 +1678,10 @@ class Fitter:
             if spread is not None:  # achieved is the mean over the seeds; how far the seeds scatter about it
                 entry["seed_spread"] = spread
                 entry["standard_error"] = spread / math.sqrt(len(s["seeds"]))
+                if target is not None:
+                    noisy = seeds_for_tolerance(spread, len(s["seeds"]), achieved, entry["tolerance"])
+                    if noisy is not None:
+                        entry["seed_noise"] = noisy
             if key in unreachable:
                 entry["reachable_range"] = unreachable[key]
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "

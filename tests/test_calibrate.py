@@ -542,9 +542,10 @@ class _StrainTermBelow(_StandIn):
 
 
 def test_the_tension_stage_tries_the_other_side_where_the_strain_term_is_off(specimen, tmp_path):
-    """From eps_th x 2, where UCS no longer sees the strain threshold: the first step (up, BTS ~ eps_th assumed) finds
-    both tests flat in eps_th; the stage then tries the other side, where UCS does see it, and its Newton steps meet
-    E, UCS and BTS (the stage before gave up on one side)."""
+    """From eps_th x 2, where UCS no longer sees the strain threshold: the first probe (eps_th up, BTS ~ eps_th assumed)
+    finds both tests flat in eps_th; the stage then raises the thresholds' ratio by e (theta_th scaled for BTS, eps_th
+    with it and down by e), where UCS does see eps_th, and its Newton steps meet E, UCS and BTS (the stage before gave
+    up after the first probe)."""
     targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
                              tolerance={"young_gpa": 0.03, "ucs_mpa": 0.03, "bts_mpa": 0.03})  # the recovery's
     lines = []
@@ -555,7 +556,7 @@ def test_the_tension_stage_tries_the_other_side_where_the_strain_term_is_off(spe
     f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
     f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
     summary, params, _ = f.run(str(tmp_path), progress=False)
-    assert any("on the way up; the other side tried" in line for line in lines), lines
+    assert any("the thresholds' ratio tried higher by x2.72" in line for line in lines), lines
     assert summary["converged"], (summary["status"], lines)
     # BTS sets theta_th exactly; UCS then needs min(eps_th, 1.5 s0) = s0, within twice UCS's tolerance (UCS ~ eps_th^0.5)
     assert params["angle_threshold"]["value"] == pytest.approx(truth["angle_threshold"], rel=0.01)
@@ -564,13 +565,14 @@ def test_the_tension_stage_tries_the_other_side_where_the_strain_term_is_off(spe
 
 
 def test_a_bts_the_strain_threshold_does_not_move_is_reported_missed(specimen, tmp_path):
-    """As measured on the small disc (d log BTS / d log eps_th = 0.000): the tension stage measures the slope after
-    one step, stops, keeps the scaling stage's point, and the fit says BTS is missed (exit code 4's status) with the
-    slope it measured."""
-    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=12.0)
+    """As measured at the main job's point (d log BTS / d log eps_th = 0.000, UCS 0.006; the small disc crushes, BTS ~
+    theta_th): the tension stage probes eps_th, then the thresholds' ratio the other way twice, finds both tests flat
+    in eps_th every time, stops, keeps the scaling stage's point, and the fit says BTS is missed (exit code 4's status)
+    with the slope it measured."""
+    targets = SummaryTargets(young_gpa=50.0, ucs_mpa=150.0, bts_mpa=20.0)  # 12.25 MPa after the scalings
     f = _stand_in_fitter(specimen, targets, runs=4)
     s0 = f.values["strain_threshold"]
-    f._tension = _StandInTension(f.values["youngs_modulus"], s0, a=0.0)
+    f._tension = _CrushingDisc(f.values["youngs_modulus"], f.values["angle_threshold"])
     summary, params, _ = f.run(str(tmp_path), progress=False)
     assert not summary["converged"] and "bts_mpa" in summary["status"]
     bts = summary["metrics"]["bts_mpa"]
@@ -1093,3 +1095,21 @@ def test_a_recovery_measures_its_noise_floor_as_the_gauss_newton_stage_does(medi
     assert out["within"] is False  # UCS 6.7 % low against 3 %
     at.update(ucs_mpa=151.0, peak_strain=3.1e-3)
     assert recovery.at_truth(f, truth, keys)["within"] is True
+
+
+def test_a_tolerance_below_the_seed_noise_is_said_with_the_seeds_it_needs():
+    """``seeds_for_tolerance``: a target whose tolerance is tighter than the seeds' standard error of its mean (the
+    default specimen's peak strain: 14 % per seed, 5 % over 8 seeds, against 3 %) is flagged with the fewest seeds
+    whose standard error is within it; one within, or one seed, is not."""
+    from calibrate.fit import seeds_for_tolerance
+
+    for spread, achieved, tol in ((0.1, 1.0, 0.03), (0.47e-3, 3.28e-3, 0.03), (8.5, -86.0, 0.03)):
+        out = seeds_for_tolerance(spread, 8, achieved, tol)
+        rel = spread / abs(achieved)
+        assert out["standard_error_relative"] == pytest.approx(rel / math.sqrt(8))
+        k = out["seeds_needed"]
+        assert rel / math.sqrt(k) <= tol < rel / math.sqrt(k - 1)  # the fewest that suffice
+        assert f"--seeds {k}" in out["note"]
+    assert seeds_for_tolerance(0.05, 8, 1.0, 0.03) is None  # 1.8 % standard error
+    assert seeds_for_tolerance(0.5, 1, 1.0, 0.03) is None
+    assert seeds_for_tolerance(math.nan, 8, 1.0, 0.03) is None
