@@ -922,16 +922,17 @@ class Fitter:
         """Stage 2b (a BTS target): the two thresholds for BTS and UCS together, E_b kept from the scaling stage's best
         check (which met E and UCS with the angle threshold alone).  Newton steps in the logs of (eps_th, theta_th) on
         (log BTS / target, log UCS / target), each point's UCS check carrying its Brazilian check (``tension_runs`` of
-        them at most).  The first step moves the strain threshold alone and assumes BTS ~ eps_th; it measures both
-        tests' slope in eps_th, and the threshold scaling gives the angle threshold's (both thresholds x k =>
-        every strength x k, exact for a linear network: d log F / d log theta_th = 1 - d log F / d log eps_th; Broyden
-        updates learn the rest).  The two tests then determine the thresholds as far as their slopes in eps_th differ
-        (the Jacobian's determinant is their difference): where they move alike (|difference| < MIN_TENSION_SLOPE;
-        measured at the main job's point: d log BTS / d log eps_th = 0.000, UCS 0.006, the small disc crushing under
-        its platens on the bending term) the stage stops and keeps the scaling stage's point.  Where the strain term
-        acts in compression (measured at the recovery's truth: UCS 0.49, BTS 0.015) BTS fixes the angle threshold and
-        UCS the strain threshold.  Without a UCS target or with the angle threshold not fitted, secant steps in the
-        strain threshold alone on BTS.  The next state, at the stage's best point."""
+        them at most).  The Jacobian comes from one probe from the start and threshold scaling (both thresholds x k
+        => every strength x k, exact for a linear network: J (1, 1) = (1, 1); ``_tension_jacobian``), then Broyden
+        updates.  The first probe moves the strain threshold alone (BTS ~ eps_th assumed).  The two tests determine
+        the thresholds as far as their slopes in eps_th differ (with the scaling, that difference is the Jacobian's
+        determinant).  Where it is below MIN_TENSION_SLOPE the thresholds' ratio is tried the other way, by e and then
+        e^2, the angle threshold scaled for BTS (measured on the default specimen from the recovery's start: UCS's
+        slope 0.03-0.05 on both sides of the scalings' point, 0.49 at the truth: the strain term acts in compression
+        only near the truth's ratio); flat every time (measured at the main job's point: d log BTS / d log eps_th =
+        0.000, UCS 0.006, the small disc crushing under its platens on the bending term) the stage stops and keeps
+        the scaling stage's point.  Without a UCS target or with the angle threshold not fitted, secant steps in the
+        strain threshold alone on BTS.  The next state, at the stage's best point (squared misfits in tolerances)."""
         state = state._replace(stage="tension")
         self._tension_stage = True
         if "bts_mpa" not in self._judged(state.reachable):
@@ -1122,7 +1123,7 @@ class Fitter:
                      + (f", curve RMS {math.sqrt(float(r[len(keys):] @ r[len(keys):])):.2f}" if len(r) > len(keys) else "")
                      + f" (cost {cost(r):.3g})")
 
-        best = best_check(state.checks)
+        best = self._least_cost_check(state.checks, keys)
         centre = dict(best["values"]) if best is not None else dict(state.values)
         if best is not None:
             state = state._replace(speed_factor=best["speed_factor"])
@@ -1205,6 +1206,28 @@ class Fitter:
                 J = None  # an updated Jacobian led astray: measure it again at the centre
         self.log(f"Gauss-Newton stage: {used} hard checks" + (" (its budget spent)" if used >= budget else ""))
         return state._replace(values=centre)
+
+    def _least_cost_check(self, checks: list, keys) -> dict | None:
+        """Where the Gauss-Newton stage starts: the check with the least sum of squared misfits in tolerances over
+        ``keys`` and the lab curve (the stage's own objective, ``residuals``; the curve's rows sum to (RMS / tolerance)^2)
+        among those that ran every judged test and passed the quasi-static test; ``best_check`` (the largest single
+        misfit) where none has every figure.  Found on the default specimen's recovery with BTS (session 17): the
+        tension stage's last check met BTS and UCS, but the scaling stage's check (BTS 6 tolerances off, cost 137)
+        had the smaller largest misfit, so the stage started from it and the tension stage's work was lost."""
+        def cost(c):
+            total = 0.0
+            for k in keys:
+                ratio = c["achieved"].get(k, math.nan) / getattr(self.targets, k)
+                if not ratio > 0:
+                    return math.inf
+                total += (math.log(ratio) / _residual_scale(self.targets, k)) ** 2
+            if self.curve_judged:
+                total += (c["achieved"].get("curve_rms_fraction", math.nan) / self.options.curve_tolerance) ** 2
+            return total if math.isfinite(total) else math.inf
+
+        pool = [(cost(c), i) for i, c in enumerate(checks) if c.get("measured", True) and c["quasi_static"]]
+        pool = [(v, i) for v, i in pool if math.isfinite(v)]
+        return checks[min(pool)[1]] if pool else best_check(checks)
 
     # ------------------------------------------------------------ stage 3: gradients
     def loss_fn(self, prob, curve=None, values=None):

@@ -1113,3 +1113,32 @@ def test_a_tolerance_below_the_seed_noise_is_said_with_the_seeds_it_needs():
     assert seeds_for_tolerance(0.05, 8, 1.0, 0.03) is None  # 1.8 % standard error
     assert seeds_for_tolerance(0.5, 1, 1.0, 0.03) is None
     assert seeds_for_tolerance(math.nan, 8, 1.0, 0.03) is None
+
+
+def test_the_gauss_newton_stage_starts_from_its_least_cost_check(specimen):
+    """The Gauss-Newton stage minimises the sum of squared misfits in tolerances, so it starts from the check where that
+    is least (found on the default specimen's recovery with BTS: it started from the check with the smaller largest
+    misfit, BTS 6 tolerances off, and lost the tension stage's point), among the checks that ran every judged test and
+    are quasi-static; ``best_check`` (the returned point's rule) is unchanged."""
+    from calibrate.fit import best_check
+
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=10.0,
+                             tolerance={"young_gpa": 0.03, "ucs_mpa": 0.03, "bts_mpa": 0.06})
+    f = _stand_in_fitter(specimen, targets, runs=4)
+
+    def check(name, e, u, b, score, **kw):
+        return {"source": name, "score": score, "measured": True, "quasi_static": True,
+                "achieved": {"young_gpa": e, "ucs_mpa": u, "bts_mpa": b}, **kw}
+
+    keys = ["young_gpa", "ucs_mpa", "bts_mpa"]
+    spread = check("spread", 41.2, 103.5, 10.7, 1.17)  # three figures about one tolerance off
+    one_off = check("one off", 40.0, 100.0, 9.0, 1.67)  # BTS 1.7 tolerances off, the rest met
+    assert best_check([spread, one_off])["source"] == "spread"
+    cost = {c["source"]: sum((math.log(c["achieved"][k] / getattr(targets, k)) / targets.tolerance[k]) ** 2 for k in keys)
+            for c in (spread, one_off)}
+    assert cost["one off"] < cost["spread"]  # 3.1 against 3.6
+    assert f._least_cost_check([spread, one_off], keys)["source"] == "one off"
+    fast = check("fast", 40.0, 100.0, 10.0, 1.2, quasi_static=False)
+    no_bts = check("no BTS", 40.0, 100.0, math.nan, 2.0, measured=False)
+    assert f._least_cost_check([spread, one_off, fast, no_bts], keys)["source"] == "one off"
+    assert f._least_cost_check([fast], keys)["source"] == "fast"  # none has every figure: best_check's
