@@ -1079,7 +1079,8 @@ class Fitter:
 
     def fit_features(self, state: FitState) -> FitState:
         """Stage 3 for summary targets: Levenberg-Marquardt (damped Gauss-Newton) in the logs of the fitted
-        parameters on the targets' residuals in units of their tolerance, from the best check so far.
+        parameters on the targets' residuals in units of their tolerance, from the check so far whose sum of squared
+        residuals is least (``_least_cost_check``).
 
         The derivative is the one chosen by measurement (issue #14 item 2, ``calibrate.sensitivity``): central
         differences at e^+-h of the seed mean, the same seeds at every point (the straight-through derivative of a
