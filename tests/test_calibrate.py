@@ -479,11 +479,14 @@ def test_a_bts_target_is_met_by_the_strain_threshold(specimen, tmp_path):
 
 class _BothThresholds(_StandIn):
     """UCS in closed form where both terms of the breakage measure act: UCS = c E_b (eps_th / s0)^0.5 (theta_th / t0)^0.5,
-    the exponents summing to 1 as threshold scaling says (measured at the recovery's truth: 0.49 and 0.59)."""
+    the exponents summing to 1 as threshold scaling says (measured at the recovery's truth: 0.49 and 0.59); the strain
+    term acting only below ``cap`` x s0 (eps_th capped there)."""
+    cap = math.inf
 
     def __init__(self, fitter, values, speed_factor, e0, t0):
         super().__init__(fitter, values, speed_factor, e0, t0)
-        k = (values["strain_threshold"] / fitter.e_th0) ** 0.5 * (values["angle_threshold"] / t0) ** 0.5
+        eps = min(values["strain_threshold"], self.cap * fitter.e_th0)
+        k = (eps / fitter.e_th0) ** 0.5 * (values["angle_threshold"] / t0) ** 0.5
         self.summary.update(ucs_mpa=100.0 * self.summary["young_gpa"] / 40.0 * k, crack_initiation_mpa=40.0 * k)
 
 
@@ -501,6 +504,28 @@ class _CrushingDisc(_StandInTension):
         return {"bts_mpa": bts, "quasi_static": True, "quasi_static_error": 0.01, "seeds": list(seeds)}
 
 
+class _StrainTermBelow(_BothThresholds):
+    """UCS whose strain term acts only below 1.5 x the truth's strain threshold s0 (as measured on the default specimen:
+    d log UCS / d log eps_th 0.49 at the truth, 0.033 at 2 s0 and above)."""
+    cap = 1.5
+
+
+def _crushing_disc_fit(specimen, tmp_path, stand_in, tolerance):
+    """E, UCS and BTS from eps_th x 2 with ``stand_in``'s UCS and the crushing disc: (truth, summary, params, the log's
+    lines, the disc)."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
+                             tolerance={"young_gpa": tolerance, "ucs_mpa": tolerance, "bts_mpa": tolerance})
+    lines = []
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=stand_in)
+    f.log = lines.append
+    truth = dict(f.values)
+    f.e_th0 = truth["strain_threshold"]
+    f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
+    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    return truth, summary, params, lines, f
+
+
 def test_bts_and_ucs_together_set_both_thresholds_where_ucs_sees_the_strain_threshold(specimen, tmp_path):
     """Found on the default specimen's recovery with BTS (session 17): where the strain term acts in compression, UCS
     moves with both thresholds while the crushing disc's BTS sees the angle threshold alone.  From the strain threshold
@@ -508,16 +533,7 @@ def test_bts_and_ucs_together_set_both_thresholds_where_ucs_sees_the_strain_thre
     alone on BTS (the stage before) measured a slope of 0 and gave up.  The stage now measures both tests' slopes in
     eps_th on its first step, takes the angle threshold's from threshold scaling, and Newton steps on (BTS, UCS) land
     on the truth (the power laws are exact in logs)."""
-    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
-                             tolerance={"young_gpa": 0.005, "ucs_mpa": 0.005, "bts_mpa": 0.005})
-    lines = []
-    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_BothThresholds)
-    f.log = lines.append
-    truth = dict(f.values)
-    f.e_th0 = truth["strain_threshold"]
-    f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
-    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
-    summary, params, _ = f.run(str(tmp_path), progress=False)
+    truth, summary, params, lines, f = _crushing_disc_fit(specimen, tmp_path, _BothThresholds, 0.005)
     assert summary["converged"], summary["status"]
     for k in ("youngs_modulus", "strain_threshold", "angle_threshold"):
         assert params[k]["value"] == pytest.approx(truth[k], rel=1e-3), k
@@ -530,32 +546,12 @@ def test_bts_and_ucs_together_set_both_thresholds_where_ucs_sees_the_strain_thre
     assert f._tension.calls == 4, lines
 
 
-class _StrainTermBelow(_StandIn):
-    """UCS whose strain term acts only below 1.5 x the truth's strain threshold s0 (as measured on the default specimen:
-    d log UCS / d log eps_th 0.49 at the truth, 0.033 at 2 s0 and above): UCS = c E_b (theta_th / t0)^0.5
-    (min(eps_th, 1.5 s0) / s0)^0.5."""
-
-    def __init__(self, fitter, values, speed_factor, e0, t0):
-        super().__init__(fitter, values, speed_factor, e0, t0)
-        k = (min(values["strain_threshold"], 1.5 * fitter.e_th0) / fitter.e_th0) ** 0.5 * (values["angle_threshold"] / t0) ** 0.5
-        self.summary.update(ucs_mpa=100.0 * self.summary["young_gpa"] / 40.0 * k, crack_initiation_mpa=40.0 * k)
-
-
 def test_the_tension_stage_tries_the_other_side_where_the_strain_term_is_off(specimen, tmp_path):
     """From eps_th x 2, where UCS no longer sees the strain threshold: the first probe (eps_th up, BTS ~ eps_th assumed)
     finds both tests flat in eps_th; the stage then raises the thresholds' ratio by e (theta_th scaled for BTS, eps_th
     with it and down by e), where UCS does see eps_th, and its Newton steps meet E, UCS and BTS (the stage before gave
     up after the first probe)."""
-    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, bts_mpa=8.0,
-                             tolerance={"young_gpa": 0.03, "ucs_mpa": 0.03, "bts_mpa": 0.03})  # the recovery's
-    lines = []
-    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=_StrainTermBelow)
-    f.log = lines.append
-    truth = dict(f.values)
-    f.e_th0 = truth["strain_threshold"]
-    f._tension = _CrushingDisc(truth["youngs_modulus"], truth["angle_threshold"])
-    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
-    summary, params, _ = f.run(str(tmp_path), progress=False)
+    truth, summary, params, lines, f = _crushing_disc_fit(specimen, tmp_path, _StrainTermBelow, 0.03)  # the recovery's
     assert any("the thresholds' ratio tried higher by x2.72" in line for line in lines), lines
     assert summary["converged"], (summary["status"], lines)
     # BTS sets theta_th exactly; UCS then needs min(eps_th, 1.5 s0) = s0, within twice UCS's tolerance (UCS ~ eps_th^0.5)
