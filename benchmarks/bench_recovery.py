@@ -26,7 +26,7 @@ or, with ``--bts``, as a prediction: the check at the truth over its seeds and a
 after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.
 By default the truth's seeds are the fit's own (0..K-1): the fit's model can then meet the targets exactly, and what
 is measured is whether the targets determine the parameters and whether the stage finds them, apart from seed noise.
-After the fit (not with ``--tiny``) the fit's own check at the truth over the fit's seeds gives the noise floor: the
+After the fit the fit's own check at the truth over the fit's seeds gives the noise floor: the
 truth's figures on the fit's seeds against the targets and their cost (``at_truth``), beside the fitted point's
 (``fitted_misfit``).  Printed and written as ``recovery.json`` into ``--out`` (default benchmarks/results) with the
 machine's load.
@@ -121,7 +121,7 @@ def main(argv=None):
                       tolerance=tol, feature_runs=2 * 4 + 1 if a.tiny else a.feature_runs, out_dir=work,
                       iterations=2 if a.tiny else 12, uncertainty=not a.tiny, curve=a.curve,
                       curve_tolerance=a.tolerance if a.curve_tolerance is None else a.curve_tolerance, keys=keys,
-                      bts_check=a.bts, truth_check=not a.tiny)
+                      bts_check=a.bts, truth_check=True)
     out.update(n_particles=int(sp.n_spheres), machine=machine, load_avg_1min_after=os.getloadavg()[0])
     for k, e in out["parameter_error"].items():
         ident = out.get("identifiable", {}).get(k)

@@ -197,8 +197,8 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
                         "fitted_seed_spread_mpa": m.get("seed_spread")}
     elif bts_check:
         t0 = time.perf_counter()
-        at_truth = brazilian(f.tension_check, truth, truth_seeds, "the truth")
-        extra["bts"] = {**predicted_bts(at_truth, f.tension_check.run({**truth, **fitted}, f.seeds())),
+        truth_bts = brazilian(f.tension_check, truth, truth_seeds, "the truth")
+        extra["bts"] = {**predicted_bts(truth_bts, f.tension_check.run({**truth, **fitted}, f.seeds())),
                         "wall_seconds": time.perf_counter() - t0}
     metrics = {k: summary["metrics"][k] for k in keys}
     extra["fitted_misfit"] = misfit(f, {k: m["relative_error"] for k, m in metrics.items()},
