@@ -267,7 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seeds run at once (default: one per core; the results do not depend on it)")
     f.add_argument("--tension-runs", type=_positive_int, default=6,
                    help="Brazilian checks at most for a BTS target (bts_mpa: both thresholds, for BTS and UCS together; "
-                        "its start, up to two steps in the strain threshold alone, then Newton steps; default 6)")
+                        "its start, a step in the strain threshold, up to two in the thresholds' ratio, then Newton steps; "
+                        "default 6)")
     f.add_argument("--no-uncertainty", action="store_true",
                    help="skip the sensitivity matrix and the parameters' standard deviations at the end (saves two "
                    "hard checks per fitted threshold: the central differences at e^+-0.1)")

@@ -148,7 +148,7 @@ class FitOptions:
     # one hard check per fitted threshold / Weibull parameter)
     uncertainty: bool = True
     # Brazilian checks at most for a BTS target (calibrate.tension), each with its UCS check: the tension stage's start,
-    # its steps in the strain threshold alone (up to two, one on each side) and its Newton steps in both thresholds
+    # its probes (the strain threshold alone, then up to two in the thresholds' ratio) and its Newton steps
     tension_runs: int = 6
     # what fits the targets the scalings leave (stage 3): "gauss-newton" on the seed mean (summary targets and a lab
     # curve's points), "gradient" (Adam through the run: its derivative is wrong past crack initiation), or "auto"
@@ -1071,11 +1071,22 @@ class Fitter:
     def residuals(self, summary: dict, keys) -> np.ndarray:
         """sqrt(weight) log(achieved / target) / tolerance of the targets ``keys`` in a check's summary (NaN where a
         figure is not defined or has the other sign)."""
-        out = []
-        for k in keys:
-            ratio = self.achieved(summary, k) / getattr(self.targets, k)
-            out.append(math.log(ratio) / _residual_scale(self.targets, k) if ratio > 0 else math.nan)
-        return np.array(out)
+        return np.array([self._residual(k, self.achieved(summary, k)) for k in keys])
+
+    def _residual(self, key: str, achieved) -> float:
+        ratio = (math.nan if achieved is None else achieved) / getattr(self.targets, key)
+        return math.log(ratio) / _residual_scale(self.targets, key) if ratio > 0 else math.nan
+
+    def misfit(self, achieved: dict, keys) -> dict:
+        """The Gauss-Newton stage's objective at a point from its figures ``achieved`` {key: figure, and
+        "curve_rms_fraction" where a lab curve is judged} (a check's "achieved"): {"in_tolerances" {key: residual
+        (``residuals``), "curve": RMS / curve tolerance (the curve's rows sum to its square)}, "cost": their sum of
+        squares, NaN where a figure is missing}."""
+        r = {k: self._residual(k, achieved.get(k)) for k in keys}
+        if self.curve_judged:
+            rms = achieved.get("curve_rms_fraction")
+            r["curve"] = (math.nan if rms is None else rms) / self.options.curve_tolerance
+        return {"in_tolerances": r, "cost": float(sum(x * x for x in r.values()))}
 
     def fit_features(self, state: FitState) -> FitState:
         """Stage 3 for summary targets: Levenberg-Marquardt (damped Gauss-Newton) in the logs of the fitted
@@ -1215,18 +1226,8 @@ class Fitter:
         misfit) where none has every figure.  Found on the default specimen's recovery with BTS (session 17): the
         tension stage's last check met BTS and UCS, but the scaling stage's check (BTS 6 tolerances off, cost 137)
         had the smaller largest misfit, so the stage started from it and the tension stage's work was lost."""
-        def cost(c):
-            total = 0.0
-            for k in keys:
-                ratio = c["achieved"].get(k, math.nan) / getattr(self.targets, k)
-                if not ratio > 0:
-                    return math.inf
-                total += (math.log(ratio) / _residual_scale(self.targets, k)) ** 2
-            if self.curve_judged:
-                total += (c["achieved"].get("curve_rms_fraction", math.nan) / self.options.curve_tolerance) ** 2
-            return total if math.isfinite(total) else math.inf
-
-        pool = [(cost(c), i) for i, c in enumerate(checks) if c.get("measured", True) and c["quasi_static"]]
+        pool = [(self.misfit(c["achieved"], keys)["cost"], i) for i, c in enumerate(checks)
+                if c.get("measured", True) and c["quasi_static"]]
         pool = [(v, i) for v, i in pool if math.isfinite(v)]
         return checks[min(pool)[1]] if pool else best_check(checks)
 

@@ -23,7 +23,7 @@ from bpmjax.scenes.metrics import rising_points
 from bpmjax.scenes.ucs import QuasiStaticError, metric_strain
 
 from .ensemble import SeedEnsemble
-from .fit import Fitter, FitOptions, _residual_scale
+from .fit import Fitter, FitOptions
 from .targets import LabCurve, SummaryTargets, crack_initiation_ratio_of
 
 #: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
@@ -102,28 +102,19 @@ def predicted_bts(at_truth: dict, at_fit: dict) -> dict:
             "fitted_quasi_static_error": at_fit["quasi_static_error"]}
 
 
-def misfit(fitter: Fitter, errors: dict, curve_fraction: float | None = None) -> dict:
-    """The Gauss-Newton stage's measure of a point's misfit from its figures' relative errors ``errors`` {key: achieved /
-    target - 1} and its curve's RMS misfit over the lab's peak: {"in_tolerances" {key: log(1 + error) / tolerance,
-    "curve": RMS / curve tolerance}, "cost": their sum of squares} (NaN where a figure is missing)."""
-    r = {k: (math.log1p(e) / _residual_scale(fitter.targets, k) if e is not None and e > -1.0 else math.nan)
-         for k, e in errors.items()}
-    if curve_fraction is not None or fitter.curve_judged:
-        r["curve"] = (math.nan if curve_fraction is None else curve_fraction) / fitter.options.curve_tolerance
-    return {"in_tolerances": r, "cost": float(sum(x * x for x in r.values()))}
-
-
 def at_truth(fitter: Fitter, truth: dict, keys) -> dict:
     """The fit's own check at the truth, over the fit's seeds at the config's platen speed, after the fit (its
-    Brazilian check joining where BTS is judged): the figures' relative errors against the targets and ``misfit``.
+    Brazilian check joining where BTS is judged): the figures' relative errors against the targets and
+    ``Fitter.misfit``.
     The noise floor of a recovery whose truth's seeds are not the fit's: a cost the fit's answer need not beat, and
     figures that miss their tolerance here cannot be met at the truth by any fit with these seeds (not counted in
     the fit's runs)."""
     s = fitter.hard_run(truth).summary
-    errors = {k: fitter.achieved(s, k) / getattr(fitter.targets, k) - 1.0 for k in keys}
+    achieved = {k: fitter.achieved(s, k) for k in keys}
     curve = s.get("curve_rms_fraction") if fitter.curve_judged else None
-    return {"relative_error": errors, **({"curve_rms_fraction": curve} if curve is not None else {}),
-            **misfit(fitter, errors, curve), "within": bool(fitter.score(s) <= 1.0),
+    return {"relative_error": {k: a / getattr(fitter.targets, k) - 1.0 for k, a in achieved.items()},
+            **({"curve_rms_fraction": curve} if curve is not None else {}),
+            **fitter.misfit({**achieved, "curve_rms_fraction": curve}, keys), "within": bool(fitter.score(s) <= 1.0),
             "quasi_static_error": float(s["quasi_static_error"])}
 
 
@@ -165,7 +156,7 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     check).  The report's "bts" {truth_mpa, fitted_mpa, relative_error, their seed spreads, "target"}: the fit's BTS
     against the truth's where BTS is a target, and with ``bts_check`` where it is not (the Brazilian check at the
     truth over its seeds and at the fitted point over the fit's, after the fit: a prediction, not in its cost).  The
-    report's "fitted_misfit": the returned point's ``misfit``; with ``truth_check`` "at_truth" (``at_truth``: the fit's
+    report's "fitted_misfit": the returned point's ``Fitter.misfit``; with ``truth_check`` "at_truth" (``at_truth``: the fit's
     own check at the truth, the noise floor; not counted in "checks")."""
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
                          iterations=iterations, method="gauss-newton",
@@ -201,8 +192,9 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
         extra["bts"] = {**predicted_bts(truth_bts, f.tension_check.run({**truth, **fitted}, f.seeds())),
                         "wall_seconds": time.perf_counter() - t0}
     metrics = {k: summary["metrics"][k] for k in keys}
-    extra["fitted_misfit"] = misfit(f, {k: m["relative_error"] for k, m in metrics.items()},
-                                    summary["curve"]["rms_misfit_fraction"] if curve else None)
+    extra["fitted_misfit"] = f.misfit({**{k: m["achieved"] for k, m in metrics.items()},
+                                       "curve_rms_fraction": summary["curve"]["rms_misfit_fraction"] if curve else None},
+                                      keys)
     if truth_check:
         t0 = time.perf_counter()
         extra["at_truth"] = {**at_truth(f, truth, keys), "wall_seconds": time.perf_counter() - t0}
