@@ -333,6 +333,29 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--overwrite", action="store_true",
                    help="replace the finished test in --out (a folder with run.h5 or summary.json is refused otherwise)")
     b.set_defaults(func=_cmd_brazilian)
+    t = sub.add_parser(
+        "direct-tension",
+        help="direct (uniaxial) tension test of the UCS specimen, its ends gripped",
+        description=(
+            "Direct tension test: the UCS config's cylinder (the same file 'bpmjax ucs' reads) with the particles "
+            "within two largest radii of each end face gripped, the bottom grip fixed, the top one pulled up at "
+            "[platens] speed (m/s) without rotating; no contact law. Run until the stress falls below [loading] "
+            "stop_fraction x peak after beams have broken. The strength is the largest of the mean of the two grips' "
+            "loads over pi D^2 / 4. Writes DIR/curve.csv (strain = the grips' separation growth / H0, stresses in "
+            "MPa), summary.json (direct_tension_mpa in MPa, peak_strain, young_secant_gpa in GPa, quasi-static "
+            "error) and curve.png. This is the test that sees the beams' strain threshold (docs/tension.md)."
+        ),
+    )
+    t.add_argument("--config", help="UCS config (TOML), as for 'bpmjax ucs'; [contacts] is not used")
+    t.add_argument("--specimen", help="specimen HDF5 from 'bpmjax pack --shape cylinder' (axis along z); default: "
+                                      "[specimen] file, or packed from [specimen]")
+    t.add_argument("--out", required=True, help="output directory")
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument("--allow-dynamic", action="store_true",
+                   help="accept a run that fails the quasi-static check (grip loads differ by more than 5 %% before the "
+                        "peak): warn instead of exiting with code 4")
+    t.add_argument("--overwrite", action="store_true", help="replace the finished test in --out")
+    t.set_defaults(func=_cmd_direct_tension)
     # the blast scene's options here, its code imported when it runs
     bl = sub.add_parser(
         "blast",
@@ -368,6 +391,12 @@ def _cmd_blast(args) -> int:
 
 def _cmd_brazilian(args) -> int:
     from bpmjax.scenes.brazilian import run_command
+
+    return run_command(args)
+
+
+def _cmd_direct_tension(args) -> int:
+    from bpmjax.scenes.direct_tension import run_command
 
     return run_command(args)
 
