@@ -44,9 +44,9 @@ from bpmjax.io.jsonfile import write_json
 from bpmjax.io.output import prepare_out_dir
 from bpmjax.io.plots import save_figure, subplots
 from bpmjax.scenes.brazilian import RUN_ENDS, loading_window, quasi_static_error
-from bpmjax.scenes.plan import build
+from bpmjax.scenes.plan import Plan, build
 from bpmjax.scenes.ucs import (QuasiStaticError, UCSConfig, judge_quasi_static, load_config, load_specimen,
-                               resolution_warning, softened, ucs_plan, write_curve)
+                               resolution_warning, softened, specimen_size, write_curve)
 
 #: the command's exit code of a test that did not reach its goal (as ``bpmjax ucs``): not quasi-static, or no peak
 EXIT_NOT_QUASI_STATIC = 4
@@ -97,23 +97,27 @@ def grips(positions, radii, depth: float = GRIP_DEPTH) -> tuple:
 
 
 def tension_plan(cfg: UCSConfig, specimen):
-    """The test's plan and its geometry: the UCS plan of ``cfg`` and ``specimen`` without its platens and contact
-    law, with the two grips (``grips``) as particle groups."""
-    plan, geo = ucs_plan(cfg, specimen)
-    bottom, top = grips(plan.positions, plan.radii)
+    """The test's plan and its geometry: the UCS config's specimen and bonding (``[beams]``, ``[damping]``,
+    ``[simulation]``), centred on the origin, with the two grips (``grips``) as particle groups; no walls, no
+    contact law."""
+    x = np.asarray(specimen.positions, np.float64)
+    r = np.asarray(specimen.radii, np.float64)
+    diameter, height = specimen_size(specimen)
+    bottom, top = grips(x, r)
     if len(bottom) == 0 or len(top) == 0 or np.intersect1d(bottom, top).size:
         raise SceneError(f"{cfg.path}: the specimen is too short for two grips of {GRIP_DEPTH:g} largest radii each "
-                         f"(height {geo['height'] * 1e3:.3g} mm); pack a longer cylinder")
+                         f"(height {height * 1e3:.3g} mm); pack a longer cylinder")
     speed = float(cfg["platens"]["speed"])
     groups = [Group("bottom grip", bottom, fixed=True),
               Group("top grip", top, velocity=[0.0, 0.0, speed], angular_velocity=[0.0, 0.0, 0.0])]
     # centred on the origin: the coordinates' rounding is then the finest the precision gives (a float32 grip at
     # z = 24 mm moving 2.8e-9 m per step, 1.5 spacings of its coordinate, moved 1.32 x too far: measured)
-    r = np.asarray(plan.radii, np.float64)[:, None]
-    x = np.asarray(plan.positions, np.float64)
-    x = x - 0.5 * ((x - r).min(0) + (x + r).max(0))
-    plan = dataclasses.replace(plan, positions=x, walls=[], contacts=None, groups=groups)
-    return plan, dict(height=geo["height"], diameter=geo["diameter"], area=geo["area"], speed=speed,
+    x = x - 0.5 * ((x - r[:, None]).min(0) + (x + r[:, None]).max(0))
+    layer = np.asarray(specimen.layer)
+    plan = Plan(positions=x, radii=r, material=layer, beam_pairs=np.asarray(specimen.beam_pairs), beams=cfg["beams"],
+                damping=cfg["damping"], simulation=cfg["simulation"], density=2650.0, groups=groups,
+                n_materials=1 + int(np.max(layer)) if len(r) else 1, source=cfg.path)
+    return plan, dict(height=height, diameter=diameter, area=np.pi * diameter**2 / 4.0, speed=speed,
                       grips=(bottom, top))
 
 
