@@ -85,9 +85,9 @@ from bpmjax.scenes.ucs import (QS_WARN, STRAIN_COLUMN, build_ucs, candidate_para
 
 from . import sensitivity as sens
 from .ensemble import SeedEnsemble
-from .tension import TensionCheck
+from .tension import DirectTensionCheck, TensionCheck
 from .simulator import BOUNDS, UCSProblem, to_physical, to_unconstrained
-from .targets import METRICS, TargetError, crack_initiation_ratio_of, seed_crack_initiation_ratios
+from .targets import METRICS, TENSILE, TargetError, crack_initiation_ratio_of, seed_crack_initiation_ratios
 
 NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
 # targets that are judged (report, status, exit code) but that only the Gauss-Newton stage aims at: sigma_ci / UCS
@@ -100,7 +100,8 @@ NOT_FITTED = ()  # targets a fit accepts but cannot run the test of yet
 # It enters the Laplace covariance through its sensitivity row (``calibrate.sensitivity``).
 JUDGED_ONLY = ("crack_initiation_ratio",)
 # the figures of a summary that scale with E_b (similarity: every stress alike; strains and ratios do not move)
-SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crack_initiation_mpa", "post_peak_modulus_gpa")
+SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crack_initiation_mpa", "post_peak_modulus_gpa",
+                    "direct_tension_mpa")
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
@@ -116,7 +117,10 @@ CURVE_FRACTIONS = tuple(np.round(np.linspace(0.2, 1.0, 9), 3))
 QS_SPEED_EXPONENT = 0.6  # error ~ speed^a assumed for the first slow-down (the slowest rate measured, 0.56-0.66)
 PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS", "peak_strain": "peak strain",
                "bts_mpa": "BTS", "crack_initiation_ratio": "crack initiation / UCS",
-               "peak_lateral_strain": "lateral strain at the peak", "post_peak_modulus_gpa": "post-peak modulus"}
+               "peak_lateral_strain": "lateral strain at the peak", "post_peak_modulus_gpa": "post-peak modulus",
+               "direct_tension_mpa": "direct tension"}
+#: how the tension stage's log names each tensile target's figure
+TENSILE_NAMES = {"bts_mpa": "BTS", "direct_tension_mpa": "the direct tensile strength"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 # measured on the gauge, the default job's specimen gives Poisson's ratios 0.37 (1/12) to 0.24 (1/3) and 0.14 (1/2);
 # 1/2 is the stubbiest beam kept (Euler-Bernoulli beams neglect shear deformation, which grows with d/L)
@@ -558,26 +562,37 @@ class Fitter:
         return entry["summary"]
 
     @property
-    def tension_check(self) -> TensionCheck:
-        """The fit's Brazilian check (``calibrate.tension.TensionCheck`` of its config), built when first needed (its
-        disc packed, its model built and compiled once); settable, to share one between fitters of one config."""
+    def tension_key(self) -> str:
+        """The tensile target the tension stage fits (``calibrate.targets.TENSILE``, one per fit): direct_tension_mpa
+        where it is given, else bts_mpa."""
+        return "direct_tension_mpa" if self.targets.direct_tension_mpa is not None else "bts_mpa"
+
+    @property
+    def tension_check(self):
+        """The fit's tensile check, built when first needed: for bts_mpa the Brazilian check
+        (``calibrate.tension.TensionCheck`` of its config: its disc packed, its model built and compiled once), for
+        direct_tension_mpa the direct tension check of the fit's own specimen (``DirectTensionCheck``); settable, to
+        share one between fitters of one config."""
         if self._tension is None:
-            self._tension = TensionCheck(self.base_config, threads=self.options.threads)
+            if self.tension_key == "direct_tension_mpa":
+                self._tension = DirectTensionCheck(self.base_config, specimen=self.specimen, threads=self.options.threads)
+            else:
+                self._tension = TensionCheck(self.base_config, threads=self.options.threads)
         return self._tension
 
     @tension_check.setter
     def tension_check(self, check):
         self._tension = check
 
-    @staticmethod
-    def _merged(ucs: dict, tension: dict) -> dict:
-        """A UCS check's summary with the Brazilian check's BTS (mean over the seeds, its seed figures and
-        quasi-static verdict apart: the UCS platen speed is judged on the UCS test alone)."""
+    def _merged(self, ucs: dict, tension: dict) -> dict:
+        """A UCS check's summary with the tensile check's strength (``tension_key``: the mean over the seeds, its seed
+        figures and quasi-static verdict apart: the UCS platen speed is judged on the UCS test alone)."""
+        key = self.tension_key
         out = dict(ucs)
-        out["bts_mpa"] = tension["bts_mpa"]
+        out[key] = tension[key]
         for k in ("seed_metrics", "seed_spread"):
             if k in ucs and k in tension:
-                out[k] = {**ucs[k], "bts_mpa": tension[k]["bts_mpa"]}
+                out[k] = {**ucs[k], key: tension[k][key]}
         out["tension_quasi_static"] = bool(tension["quasi_static"])
         out["tension_quasi_static_error"] = float(tension["quasi_static_error"])
         return out
@@ -593,7 +608,7 @@ class Fitter:
     @property
     def tension_on(self) -> bool:
         """Whether every hard check includes the Brazilian check: a judged BTS target, from the tension stage on."""
-        return self._tension_stage and "bts_mpa" in self._judged()
+        return self._tension_stage and self.tension_key in self._judged()
 
     def seeds(self) -> list:
         """The disorder seeds of every hard check: the config's [beams] seed and the next ``options.seeds - 1``."""
@@ -677,7 +692,7 @@ class Fitter:
         targets, so that among the points that miss a ratio no stage aims at, the best on the others is returned."""
         worst, unmeasured = 0.0, False
         for key in self._judged(reachable):
-            if key == "bts_mpa" and key not in summary:  # its test not run at this point (before the tension
+            if key in TENSILE and key not in summary:  # its test not run at this point (before the tension
                 unmeasured = True                         # stage): ranked after every measured miss
                 continue
             err = abs(self.achieved(summary, key) / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
@@ -705,7 +720,7 @@ class Fitter:
         predicted by similarity from a checked run), ``converged`` from the best one."""
         score = self.score(summary, state.reachable)
         check = {"source": source, "values": dict(values), "score": score, "within": bool(score <= 1.0),
-                 "measured": not ("bts_mpa" in self._judged(state.reachable) and "bts_mpa" not in summary),
+                 "measured": not (self.tension_key in self._judged(state.reachable) and self.tension_key not in summary),
                  "quasi_static": bool(summary["quasi_static"]), "quasi_static_error": float(summary["quasi_static_error"]),
                  "speed_factor": state.speed_factor, "verified": verified,
                  "achieved": {k: self.achieved(summary, k) for k in METRICS}}
@@ -838,7 +853,7 @@ class Fitter:
         fit = self.options.fit
         scale_e = young_t is not None and "youngs_modulus" in fit
         # the thresholds k scales: the fitted ones, less the strain threshold when a BTS target sets it (stage 2b)
-        bts = "bts_mpa" in self._judged(state.reachable)
+        bts = self.tension_key in self._judged(state.reachable)
         scaled_k = tuple(n for n in ("strain_threshold", "angle_threshold") if n in fit and not (bts and n == "strain_threshold"))
         scale_k = ucs_t is not None and bool(scaled_k)
         state = state._replace(stage="scales", scale_history=[])
@@ -932,11 +947,18 @@ class Fitter:
         only near the truth's ratio); flat every time (measured at the main job's point: d log BTS / d log eps_th =
         0.000, UCS 0.006, the small disc crushing under its platens on the bending term) the stage stops and keeps
         the scaling stage's point.  Without a UCS target or with the angle threshold not fitted, secant steps in the
-        strain threshold alone on BTS.  The next state, at the stage's best point (squared misfits in tolerances)."""
+        strain threshold alone on BTS.  The next state, at the stage's best point (squared misfits in tolerances).
+
+        The same stage fits a direct tension target (``direct_tension_mpa``, ``tension_key``) with the direct tension
+        check in the Brazilian check's place: there the first probe's slope is the test's own (measured at the
+        recovery's truth: d log T / d log eps_th 0.76, against BTS's 0.015), so the two tests determine the two
+        thresholds where BTS and UCS did not."""
         state = state._replace(stage="tension")
         self._tension_stage = True
-        if "bts_mpa" not in self._judged(state.reachable):
+        key = self.tension_key
+        if key not in self._judged(state.reachable):
             return state
+        what = TENSILE_NAMES[key]
         best = best_check(state.checks)
         start = dict(best["values"]) if best is not None else dict(state.values)
         if best is not None:
@@ -944,8 +966,8 @@ class Fitter:
         ucs_t = self.scale_targets()[1]
         joint = ucs_t is not None and "angle_threshold" in self.options.fit
         names = ("strain_threshold", "angle_threshold") if joint else ("strain_threshold",)
-        keys = ("bts_mpa", "ucs_mpa") if joint else ("bts_mpa",)
-        goals = np.array([self.targets.bts_mpa, ucs_t][:len(keys)])
+        keys = (key, "ucs_mpa") if joint else (key,)
+        goals = np.array([getattr(self.targets, key), ucs_t][:len(keys)])
         scale = np.array([_residual_scale(self.targets, k) for k in keys])
         jac = np.eye(len(names))  # BTS ~ eps_th, UCS ~ theta_th: the main job's picture, until measured
         values, x_prev, r_prev, tried = start, None, None, []
@@ -956,22 +978,22 @@ class Fitter:
             t = self.tension_run(values)
             n_new = self._count_tension(values)
             state = state._replace(simulations=state.simulations + n_new, forward_equivalents=state.forward_equivalents + n_new)
-            if not (math.isfinite(t["bts_mpa"]) and t["bts_mpa"] > 0):
-                # a disc cut off before its peak (calibrate.tension: no peak, no BTS) gives nothing to step on
-                self.log(f"{label}: no BTS (the Brazilian disc reached no peak within its step budget); the scaling "
-                         f"stage's point is kept")
+            if not (math.isfinite(t[key]) and t[key] > 0):
+                # a test cut off before its peak (calibrate.tension: no peak, no strength) gives nothing to step on
+                self.log(f"{label}: no {what} (its test reached no peak within its step budget: {t.get('status')}); "
+                         f"the scaling stage's point is kept")
                 break
-            state, res = self._check_at(state, values, f"{label}: UCS and BTS")
+            state, res = self._check_at(state, values, f"{label}: UCS and {what}")
             s = res.summary
             got = np.array([s[k] for k in keys], np.float64)
             if not np.all(np.isfinite(got) & (got > 0)):
                 break
             r, x = np.log(got / goals), np.array([math.log(values[k]) for k in names])
             tried.append((float(np.sum((r / scale) ** 2)), values))
-            self.log(f"{label}: BTS = {got[0]:.2f} MPa (target {goals[0]:g})"
+            self.log(f"{label}: {what} = {got[0]:.2f} MPa (target {goals[0]:g})"
                      + (f", UCS = {got[1]:.1f} MPa (target {goals[1]:g})" if joint else "")
                      + " at " + ", ".join(f"{k} {values[k]:.4g}" for k in names)
-                     + f"; Brazilian platen forces within {t['quasi_static_error'] * 100:.1f} %")
+                     + f"; its two ends' loads within {t['quasi_static_error'] * 100:.1f} %")
             if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
                 break
             if measured:
@@ -984,7 +1006,7 @@ class Fitter:
                 if joint:
                     self.tension_ucs_slope = float(jac[1, 0])
                 det = float(np.linalg.det(jac))  # joint: d log BTS / d log eps_th - UCS's
-                said = (f"d log BTS / d log strain_threshold = {jac[0, 0]:.3f}"
+                said = (f"d log {what} / d log strain_threshold = {jac[0, 0]:.3f}"
                         + (f", d log UCS / d log strain_threshold = {jac[1, 0]:.3f}" if joint else ""))
                 if abs(det) >= MIN_TENSION_SLOPE:
                     measured = True
@@ -1000,14 +1022,14 @@ class Fitter:
                     d = np.array([k - turn, k])
                     probes.append(d)
                     self.log(f"{label}: {said}; the thresholds' ratio tried {'higher' if turn > 0 else 'lower'} by "
-                             f"x{math.exp(abs(turn)):.3g}, both thresholds x{math.exp(k):.3g} for BTS")
+                             f"x{math.exp(abs(turn)):.3g}, both thresholds x{math.exp(k):.3g} for {what}")
                     values = dict(start, **{nm: float(np.clip(start[nm] * math.exp(di), *BOUNDS[nm]))
                                             for nm, di in zip(names, d)})
                     continue
                 else:
-                    self.log(f"BTS does not move with the strain threshold here ({said}"
+                    self.log(f"{what} does not move with the strain threshold here ({said}"
                              + (": the two tests move alike, so together they do not determine the two thresholds"
-                                if joint else "") + "): the BTS target cannot be met by it; the scaling stage's point "
+                                if joint else "") + f"): the {key} target cannot be met by it; the scaling stage's point "
                              "is kept")
                     tried = []
                     break
@@ -1296,8 +1318,8 @@ class Fitter:
         out = {}
         if self.targets.poisson is not None and "diameter_ratio" not in self.options.fit:
             out["poisson"] = "diameter_ratio"
-        if self.targets.bts_mpa is not None and "strain_threshold" not in self.options.fit:
-            out["bts_mpa"] = "strain_threshold"
+        if getattr(self.targets, self.tension_key) is not None and "strain_threshold" not in self.options.fit:
+            out[self.tension_key] = "strain_threshold"
         return out
 
     def _judged(self, reachable=None):
@@ -1717,8 +1739,8 @@ class Fitter:
                                    f"(--fit); reported, not judged")
             elif target is not None:
                 entry["status"] = "within tolerance" if abs(entry["relative_error"]) <= entry["tolerance"] else "outside tolerance"
-            if key == "bts_mpa" and self.tension_slope is not None:
-                entry["d_log_bts_d_log_strain_threshold"] = self.tension_slope  # as the tension stage measured it
+            if key == self.tension_key and self.tension_slope is not None:  # as the tension stage measured it
+                entry[f"d_log_{key.removesuffix('_mpa')}_d_log_strain_threshold"] = self.tension_slope
                 if self.tension_ucs_slope is not None:
                     entry["d_log_ucs_d_log_strain_threshold"] = self.tension_ucs_slope
             if key in JUDGED_ONLY and target is not None:

@@ -24,7 +24,7 @@ from bpmjax.scenes.ucs import QuasiStaticError, metric_strain
 
 from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
-from .targets import LabCurve, SummaryTargets, crack_initiation_ratio_of
+from .targets import TENSILE, LabCurve, SummaryTargets, crack_initiation_ratio_of
 
 #: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
 #: terms of the breakage measure act) and the lateral strain at the peak (the one that sees the Weibull modulus,
@@ -41,15 +41,27 @@ CURVE_KEYS = ("young_gpa", "ucs_mpa", "peak_strain")
 #: d log BTS / d log theta_th = 0.959 +- 0.050: the disc fails under its platens on the bending term, not by splitting
 #: at its centre, so BTS does not see the strain threshold.  It does tell apart points that trade theta_th against m
 #: to meet the UCS figures: at the default specimen's recovered points BTS was 15-27 % below the truth's, at the one
-#: recovered within 10 % +4.5 % (``bench_tension.py --recovered``).
-TARGET_KEYS = KEYS + ("bts_mpa",)
+#: recovered within 10 % +4.5 % (``bench_tension.py --recovered``).  The direct tensile strength (``direct_tension_mpa``,
+#: ``calibrate.tension.DirectTensionCheck`` on the fit's own specimen) is the tensile target that sees eps_th: d log T /
+#: d log eps_th = 0.76 at the same truth (one seed).  One tensile key per recovery, as per fit.
+TARGET_KEYS = KEYS + TENSILE
+#: the report's entry for the tensile target's truth and fitted figures
+TENSILE_REPORT = {"bts_mpa": "bts", "direct_tension_mpa": "direct_tension"}
 FITTED = ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus")
 
 
-def _probe(specimen, config, options=None) -> Fitter:
-    """A fitter of ``config`` on ``specimen`` for its set-ups and its starting values (its targets unused)."""
-    return Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0), config=config, specimen=specimen,
+def _probe(specimen, config, options=None, tensile: str | None = None) -> Fitter:
+    """A fitter of ``config`` on ``specimen`` for its set-ups, its starting values and (``tensile``: a TENSILE key) the
+    tensile check of that target (its target values unused)."""
+    extra = {tensile: 1.0} if tensile else {}
+    return Fitter(SummaryTargets(young_gpa=1.0, ucs_mpa=1.0, **extra), config=config, specimen=specimen,
                   options=options or FitOptions(), log=lambda *a: None)
+
+
+def tensile_key(keys) -> str | None:
+    """The tensile target among ``keys`` (``calibrate.targets.TENSILE``), None without one."""
+    found = [k for k in keys if k in TENSILE]
+    return found[0] if found else None
 
 
 def config_values(specimen, config, **factors) -> dict:
@@ -80,14 +92,14 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
 
 
 def brazilian(check, values: dict, seeds, what: str) -> dict:
-    """The Brazilian check ``check`` (a ``calibrate.tension.TensionCheck``, as ``Fitter.tension_check``) at ``values``
-    over ``seeds``: its summary.  Raises ValueError for ``what`` (the truth) where a member reached no peak (no BTS)
-    or the check is not quasi-static."""
+    """The tensile check ``check`` (as ``Fitter.tension_check``: the Brazilian ``calibrate.tension.TensionCheck`` or
+    the ``DirectTensionCheck``) at ``values`` over ``seeds``: its summary.  Raises ValueError for ``what`` (the truth)
+    where a member reached no peak (no strength) or the check is not quasi-static."""
     r = check.run(values, list(seeds))
     if not r["peak_reached"]:
-        raise ValueError(f"the Brazilian check at {what} has no BTS: {r['status']}")
+        raise ValueError(f"the tensile check at {what} has no strength: {r['status']}")
     if not r["quasi_static"]:
-        raise ValueError(f"the Brazilian check at {what} is not quasi-static: its platen forces differ by "
+        raise ValueError(f"the tensile check at {what} is not quasi-static: its two ends' loads differ by "
                          f"{r['quasi_static_error'] * 100:.1f} % (issue #14 item 0: every truth run is quasi-static)")
     return r
 
@@ -119,8 +131,8 @@ def at_truth(fitter: Fitter, truth: dict, keys) -> dict:
 
 
 def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
-    """(SummaryTargets, the ensemble's result; with ``bts_mpa`` among ``keys`` its summary carries the Brazilian
-    check's BTS, ``Fitter._merged``) of ``synthetic_targets``."""
+    """(SummaryTargets, the ensemble's result; with a tensile key among ``keys`` its summary carries the tensile check's
+    strength, ``Fitter._merged``; ``fitter``'s tension check is that key's, ``_probe``) of ``synthetic_targets``."""
     unknown = set(keys) - set(TARGET_KEYS)
     if unknown:
         raise ValueError(f"a recovery targets {', '.join(TARGET_KEYS)}; not {', '.join(sorted(unknown))}")
@@ -129,8 +141,8 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
     except QuasiStaticError as e:
         raise ValueError(f"the truth's ensemble is not quasi-static: {e} (issue #14 item 0: every truth run is "
                          f"quasi-static)") from e
-    if "bts_mpa" in keys:
-        res.summary = Fitter._merged(res.summary, brazilian(fitter.tension_check, truth, seeds, "the truth"))
+    if tensile_key(keys):
+        res.summary = fitter._merged(res.summary, brazilian(fitter.tension_check, truth, seeds, "the truth"))
     s = res.summary
     values = {k: float(crack_initiation_ratio_of(s) if k == "crack_initiation_ratio" else s[k]) for k in keys}
     bad = [k for k, v in values.items() if not math.isfinite(v)]
@@ -161,7 +173,8 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     options = FitOptions(fit=FITTED, seeds=seeds, uncertainty=uncertainty, feature_runs=feature_runs, threads=threads,
                          iterations=iterations, method="gauss-newton",
                          curve_tolerance=curve_tolerance)
-    probe = _probe(specimen, config, options)
+    tk = tensile_key(keys or ())
+    probe = _probe(specimen, config, options, tk)
     t0 = time.perf_counter()
     keys = tuple(keys) if keys else (CURVE_KEYS if curve else KEYS)
     targets, truth_result = _synthetic(probe, truth, truth_seeds, keys, tolerance)
@@ -169,8 +182,8 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     lab = synthetic_curve(probe, truth_result) if curve else None
     truth_wall = time.perf_counter() - t0
     f = Fitter(targets, curve=lab, config=config, specimen=specimen, options=options, log=log)
-    if "bts_mpa" in keys:
-        f.tension_check = probe.tension_check  # the disc the truth's BTS came from, built and compiled once
+    if tk:
+        f.tension_check = probe.tension_check  # the test the truth's strength came from, built and compiled once
     start = dict(truth)
     for k, factor in start_factors.items():
         start[k] = truth[k] * factor
@@ -180,10 +193,10 @@ def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 
     wall = time.perf_counter() - t0
     fitted = {k: float(params[k]["value"]) for k in FITTED}
     extra = {}
-    if "bts_mpa" in keys:
-        m = summary["metrics"]["bts_mpa"]
-        spread = truth_summary["seed_spread"]["bts_mpa"]
-        extra["bts"] = {"target": True, "truth_mpa": m["target"], "fitted_mpa": m["achieved"],
+    if tk:
+        m = summary["metrics"][tk]
+        spread = truth_summary["seed_spread"][tk]
+        extra[TENSILE_REPORT[tk]] = {"target": True, "truth_mpa": m["target"], "fitted_mpa": m["achieved"],
                         "relative_error": m["relative_error"], "truth_seed_spread_mpa": spread,
                         "fitted_seed_spread_mpa": m.get("seed_spread")}
     elif bts_check:

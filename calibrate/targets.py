@@ -72,10 +72,13 @@ MAX_STRESS_MPA = 1e4  # a larger stress is taken as a unit mistake (Pa)
 LATERAL_RATIO = 5.0  # lateral strain this many times the largest axial strain is taken as percent
 
 METRICS = ("young_gpa", "poisson", "ucs_mpa", "peak_strain", "bts_mpa", "crack_initiation_ratio", "peak_lateral_strain",
-           "post_peak_modulus_gpa")
+           "post_peak_modulus_gpa", "direct_tension_mpa")
 UNITS = {"young_gpa": "GPa", "poisson": "-", "ucs_mpa": "MPa", "peak_strain": "fraction", "bts_mpa": "MPa",
          "crack_initiation_ratio": "-", "peak_lateral_strain": "fraction, extension negative",
-         "post_peak_modulus_gpa": "GPa"}
+         "post_peak_modulus_gpa": "GPa", "direct_tension_mpa": "MPa"}
+#: the tensile targets, each the strength of its own test: the Brazilian disc (``bpmjax brazilian``) and the direct
+#: tension test of the UCS specimen (``bpmjax direct-tension``); a fit runs one of them (``calibrate.tension``)
+TENSILE = ("bts_mpa", "direct_tension_mpa")
 YOUNG_KINDS = ("tangent", "secant")
 
 # CSV column names
@@ -378,7 +381,7 @@ def _check_value(metric: str, v, where: str) -> float:
     if metric == "post_peak_modulus_gpa" and v > 1e4:
         raise TargetError(f"{where}: {v:g} GPa looks like MPa: divide by 1000 (post_peak_modulus_gpa is in GPa, the "
                           f"magnitude of the post-peak slope)")
-    if metric in ("ucs_mpa", "bts_mpa") and v > MAX_STRESS_MPA:
+    if metric in ("ucs_mpa", "bts_mpa", "direct_tension_mpa") and v > MAX_STRESS_MPA:
         raise TargetError(f"{where}: {v:g} MPa looks like Pa: divide by 1e6 ({metric} is in MPa)")
     if metric == "peak_strain" and v > MAX_STRAIN:
         raise TargetError(f"{where}: {v:g} looks like percent: divide by 100 (peak_strain is a fraction)")
@@ -423,8 +426,10 @@ class SummaryTargets:
     the fit judges it on the mean over the seeds of each seed's ratio).  peak_lateral_strain: the lateral strain
     at the peak, a fraction, extension negative (the lab CSV's convention).  post_peak_modulus_gpa: the magnitude of
     the post-peak secant slope from the peak to 70 % of it on the axial (platen) strain, GPa
-    (``bpmjax.scenes.metrics.ucs_metrics``).  These last three come after the older fields, so that positional
-    arguments of older scripts keep their meaning.
+    (``bpmjax.scenes.metrics.ucs_metrics``).  direct_tension_mpa: the direct (uniaxial) tensile strength, MPa
+    (``bpmjax direct-tension``: the UCS specimen pulled by its gripped ends); a fit takes one tensile target, this
+    or bts_mpa.  These last four come after the older fields, so that positional arguments of older scripts keep
+    their meaning.
     weight / tolerance: per metric (keys from ``METRICS``); filled with DEFAULT_WEIGHT / DEFAULT_TOLERANCE
     for each given metric.  tolerance is relative (0.03 = within 3 %).  spread: published +/- scatter of
     a metric, in its own unit, where known.  source: where the figures come from.
@@ -444,12 +449,16 @@ class SummaryTargets:
     crack_initiation_ratio: float | None = None
     peak_lateral_strain: float | None = None
     post_peak_modulus_gpa: float | None = None
+    direct_tension_mpa: float | None = None
 
     def __post_init__(self):
         where = self.source or "SummaryTargets"
         given = [m for m in METRICS if getattr(self, m) is not None]
         if not given:
             raise TargetError(f"{where}: no target given; set at least one of {', '.join(METRICS)}")
+        if all(m in given for m in TENSILE):
+            raise TargetError(f"{where}: bts_mpa and direct_tension_mpa are both given; a fit runs one tensile test "
+                              f"(its tension stage sets the strain threshold on it): keep one of the two")
         for m in given:
             setattr(self, m, _check_value(m, getattr(self, m), f"{where}: {m}"))
         for name, check, default in (("weight", _check_weight, DEFAULT_WEIGHT),

@@ -36,8 +36,9 @@ import jax
 from bpmjax.core import engine
 from bpmjax.io.config import record_step_limit
 from bpmjax.scenes import brazilian as bz
-from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static,
-                               similar_critical_steps)
+from bpmjax.scenes import direct_tension as dtn
+from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, UCSConfig, candidate_params, judge_quasi_static, load_specimen,
+                               replace_config, similar_critical_steps)
 
 from .ensemble import add_seed_figures, default_threads, distinct_seeds, run_members, seed_model
 
@@ -301,4 +302,84 @@ class TensionCheck:
         out["units"] = ("bts_mpa MPa (2 P_max / (pi D t)), forces kN, displacements mm, lengths m, dt_s and "
                         "wall_seconds s, speed_m_s m/s; metrics: means over the seeds of each seed's metric; "
                         "seed_spread: their standard deviation over the seeds (ddof 1), in each metric's unit")
+        return out
+
+
+#: the direct tension check's grip speed (m/s) at REFERENCE_MODULUS; at a candidate's modulus E_b it is
+#: DIRECT_SPEED x sqrt(E_b / REFERENCE_MODULUS) (similarity, as SPEED).  Measured on the calibration's specimen (412
+#: spheres) at the recovery's truth (eps_th 2.04e-3, theta_th 0.034, diameter ratio 1/6, float64, seed 0): 0.05 m/s
+#: gives a quasi-static error of 0.57 % and the strength 109.50 MPa, against 109.40 MPa in float32
+DIRECT_SPEED = 0.05
+#: the members' metrics of the direct tension check whose spread over the seeds is reported
+DIRECT_METRICS = ("direct_tension_mpa", "peak_strain", "young_secant_gpa")
+
+
+class DirectTensionCheck:
+    """The direct tension check of UCS calibration config ``ucs_cfg``: the mean direct tensile strength over disorder
+    seeds at a candidate (``bpmjax.scenes.direct_tension``: the UCS specimen itself, ``specimen`` or the config's,
+    pulled by its gripped ends), with the same interface as :class:`TensionCheck` (``run(values, seeds)``).
+
+    Where the Brazilian disc of the calibration's particle size crushes under its platens on the bending term (it
+    sees the angle threshold only), this test stretches every beam: at the recovery's truth d log T / d log eps_th
+    = 0.76 and d log T / d log theta_th = 0.04 (docs/tension.md).  Each candidate is the scene's own build at the
+    candidate's values (the config's [beams] replaced: its time step is chosen for it), the grips at DIRECT_SPEED x
+    sqrt(E_b / REFERENCE_MODULUS), the config's precision; each seed has the Weibull draws of ``[beams] seed = s``
+    (``calibrate.ensemble.seed_model``), in a pool of threads (``threads``, default one per core)."""
+
+    def __init__(self, ucs_cfg: UCSConfig, specimen=None, threads: int | None = None):
+        self.config = ucs_cfg
+        self.specimen = specimen if specimen is not None else load_specimen(ucs_cfg)
+        self.threads = max(1, int(threads or default_threads()))
+        self.precision_note = None  # the interface of TensionCheck: this check runs in the config's precision
+
+    def setup(self, values: dict, speed_factor: float = 1.0) -> dtn.TensionSetup:
+        """The test at the candidate's physical ``values`` (see :meth:`TensionCheck.setup`), the grips at
+        ``speed_factor`` x DIRECT_SPEED x sqrt(E_b / REFERENCE_MODULUS)."""
+        unknown = set(values) - set(VALUES)
+        if unknown:
+            raise ValueError(f"unknown candidate values {sorted(unknown)}; known: {', '.join(VALUES)}")
+        beams = {k: float(values[k]) for k in VALUES if k in values}
+        if self.config["beams"]["weibull_modulus"] is None:
+            beams.pop("weibull_modulus", None)
+        modulus = beams.get("youngs_modulus", _first(self.config["beams"]["youngs_modulus"]))
+        speed = DIRECT_SPEED * math.sqrt(modulus / REFERENCE_MODULUS) * float(speed_factor)
+        cfg = replace_config(self.config, {"beams": beams, "platens": {"speed": speed}})
+        return dtn.build_tension(cfg, specimen=self.specimen)
+
+    def member(self, setup: dtn.TensionSetup, seed: int) -> dtn.TensionResult:
+        """One seed's test: ``setup`` with the Weibull draws of disorder seed ``seed``, the scene's own run."""
+        s = dataclasses.replace(setup, model=seed_model(setup.model, seed)) if setup.model.spec.disorder else setup
+        return dtn.run_tension(s, quasi_static="ignore")
+
+    def run(self, values: dict, seeds: Sequence[int], speed_factor: float = 1.0) -> dict:
+        """The check at ``values`` over disorder ``seeds``: a summary dict with ``direct_tension_mpa`` (and every
+        DIRECT_METRICS key) the mean over the seeds of each seed's figure, ``seed_metrics``, ``seed_spread``,
+        ``quasi_static`` and ``quasi_static_error`` (the worst seed's), ``peak_reached`` (every member ended at its stop
+        criterion; else the means are NaN and ``status`` says "no peak"), ``steps``, ``wall_seconds``, ``speed_m_s``,
+        ``precision``, ``units``."""
+        seeds = distinct_seeds(seeds)
+        setup = self.setup(values, speed_factor)
+        if not setup.model.spec.disorder and len(seeds) > 1:
+            raise ValueError("several seeds need disorder: set [beams] weibull_modulus in the UCS config")
+        t0 = time.perf_counter()
+        members = run_members(lambda k: self.member(setup, seeds[k]), len(seeds), self.threads)
+        per = [m.summary for m in members]
+        out = {k: per[0][k] for k in ("n_particles", "n_beams", "diameter_m", "height_m", "dt_s")}
+        out.update(speed_m_s=setup.speed, values={k: float(v) for k, v in values.items()}, speed_factor=float(speed_factor),
+                   seeds=seeds)
+        add_seed_figures(out, per, DIRECT_METRICS)
+        judge_quasi_static(out, "direct tension check (the worst seed): top and bottom grip loads", setup.speed, "ignore")
+        out["seed_steps"] = [int(p["steps"]) for p in per]
+        out["steps"] = max(out["seed_steps"])
+        out["precision"] = str(np.dtype(setup.model.spec.dtype))
+        out["precision_note"] = None
+        out["seed_peak_reached"] = [bool(p["peak_reached"]) for p in per]
+        out["peak_reached"] = all(out["seed_peak_reached"])
+        if not out["peak_reached"]:
+            late = [s for s, ok in zip(seeds, out["seed_peak_reached"]) if not ok]
+            out["status"] = f"no peak (seeds {late}): seed {late[0]}'s {per[out['seed_peak_reached'].index(False)]['status']}"
+        out["wall_seconds"] = time.perf_counter() - t0
+        out["units"] = ("direct_tension_mpa MPa, peak_strain the grips' separation growth / H0, young_secant_gpa GPa, "
+                        "lengths m, dt_s and wall_seconds s, speed_m_s m/s; metrics: means over the seeds of each "
+                        "seed's metric; seed_spread: their standard deviation over the seeds (ddof 1)")
         return out

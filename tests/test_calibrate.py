@@ -12,7 +12,7 @@ from bpmjax.scenes.ucs import load_config, replace_config
 from calibrate.defaults import DEFAULT_CONFIG
 from calibrate.fit import FitOptions, Fitter
 from calibrate.simulator import to_physical, to_unconstrained
-from calibrate.targets import SummaryTargets
+from calibrate.targets import SummaryTargets, TargetError
 
 TINY = {
     "platens": {"speed": 0.4},
@@ -1058,7 +1058,7 @@ def test_a_recovery_takes_the_truth_bts_from_the_brazilian_check_of_its_seeds(me
     assert targets.ucs_mpa == 150.0
     assert summary["seed_spread"]["bts_mpa"] == pytest.approx(np.std([110, 111, 112, 113], ddof=1))
     assert summary["seed_spread"]["ucs_mpa"] == 5.0
-    for verdict, match in (({"peak_reached": False, "status": "no peak (seeds [101])"}, "has no BTS: no peak"),
+    for verdict, match in (({"peak_reached": False, "status": "no peak (seeds [101])"}, "has no strength: no peak"),
                            ({"quasi_static": False, "quasi_static_error": 0.12}, "not quasi-static: .* 12.0 %")):
         probe.tension_check = Disc(**verdict)
         with pytest.raises(ValueError, match=match):
@@ -1138,3 +1138,44 @@ def test_the_gauss_newton_stage_starts_from_its_least_cost_check(specimen):
     no_bts = check("no BTS", 40.0, 100.0, math.nan, 2.0, measured=False)
     assert f._least_cost_check([spread, one_off, fast, no_bts], keys)["source"] == "one off"
     assert f._least_cost_check([fast], keys)["source"] == "fast"  # none has every figure: best_check's
+
+
+class _StandInDirectTension:
+    """The direct tension check in closed form, as measured at the recovery's truth (d log T / d log eps_th 0.76,
+    theta_th 0.04): T = 60 MPa x (E_b / e0) x (eps_th / s0)^0.9 x (theta_th / t0)^0.1 (threshold scaling: the exponents
+    sum to 1), quasi-static."""
+
+    def __init__(self, e0, s0, t0):
+        self.e0, self.s0, self.t0, self.calls = e0, s0, t0, 0
+
+    def run(self, values, seeds, speed_factor=1.0):
+        self.calls += 1
+        t = (60.0 * values["youngs_modulus"] / self.e0 * (values["strain_threshold"] / self.s0) ** 0.9
+             * (values["angle_threshold"] / self.t0) ** 0.1)
+        return {"direct_tension_mpa": t, "quasi_static": True, "quasi_static_error": 0.01, "seeds": list(seeds)}
+
+
+def test_a_direct_tension_target_sets_the_strain_threshold_the_crushing_disc_does_not(specimen, tmp_path):
+    """The same start as the crushing disc's fit (eps_th x 2, UCS seeing the angle threshold alone): with a direct
+    tension target in BTS's place the tension stage's first probe measures the test's slope in eps_th (0.9 here), the
+    two tests' slopes differ by more than MIN_TENSION_SLOPE, and Newton steps on (T, UCS) land on the truth.  The
+    report names the target's slope; the check is the direct tension one (``Fitter.tension_key``)."""
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, direct_tension_mpa=60.0,
+                             tolerance={"young_gpa": 0.005, "ucs_mpa": 0.005, "direct_tension_mpa": 0.005})
+    f = _stand_in_fitter(specimen, targets, runs=4)
+    assert f.tension_key == "direct_tension_mpa"
+    truth = dict(f.values)
+    f._tension = _StandInDirectTension(truth["youngs_modulus"], truth["strain_threshold"], truth["angle_threshold"])
+    f.values = dict(truth, strain_threshold=2.0 * truth["strain_threshold"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    assert summary["converged"], summary["status"]
+    for k in ("youngs_modulus", "strain_threshold", "angle_threshold"):
+        assert params[k]["value"] == pytest.approx(truth[k], rel=2e-3), k
+    m = summary["metrics"]["direct_tension_mpa"]
+    assert m["status"] == "within tolerance"
+    assert m["d_log_direct_tension_d_log_strain_threshold"] == pytest.approx(0.9, abs=0.05)
+
+
+def test_a_fit_takes_one_tensile_target():
+    with pytest.raises(TargetError, match="keep one of the two"):
+        SummaryTargets(ucs_mpa=100.0, bts_mpa=8.0, direct_tension_mpa=6.0)
