@@ -24,6 +24,9 @@ peak strain, the figures a lab curve gives.  BTS (the Brazilian check of ``calib
 float64, about 100 s per 8 seeds) enters as a target with ``--targets ...,bts_mpa`` (every check of the fit runs it)
 or, with ``--bts``, as a prediction: the check at the truth over its seeds and at the fitted point over the fit's,
 after the fit (not in its cost).  Either way 64-bit JAX is turned on for the run, as ``bpmjax-calibrate`` does.
+The direct tensile strength (``calibrate.tension.DirectTensionCheck``: the fit's own specimen pulled by its gripped
+ends, the config's precision, about 9 s per 8 seeds) enters with ``--targets ...,direct_tension_mpa`` in BTS's place,
+at ``--tolerance`` (its seed sd at the truth, 3.9 % per seed, gives 1.7 % between an 8- and a 16-seed mean).
 By default the truth's seeds are the fit's own (0..K-1): the fit's model can then meet the targets exactly, and what
 is measured is whether the targets determine the parameters and whether the stage finds them, apart from seed noise.
 After the fit the fit's own check at the truth over the fit's seeds gives the noise floor: the
@@ -115,6 +118,7 @@ def main(argv=None):
     # seed sd of 8.7 % per seed at the truth (16 seeds): the fit's seeds 0-7 at the truth itself give 27.01 MPa
     # against 25.66 over the truth's seeds 100-115 (+5.3 %), so at 3 % the truth would not meet its own target
     tol["peak_lateral_strain"] = tol["bts_mpa"] = 2 * a.tolerance
+    tol["direct_tension_mpa"] = a.tolerance
     machine = machine_info()
     with tempfile.TemporaryDirectory() as work:
         out = recover(sp, cfg, truth, start, seeds=seeds, truth_seeds=range(a.truth_seeds, a.truth_seeds + k_truth),

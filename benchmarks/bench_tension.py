@@ -5,6 +5,7 @@
     python benchmarks/bench_tension.py --point recovery-truth   # the recovery's truth (eps_th x 0.3), about 7 minutes
     python benchmarks/bench_tension.py --recovered benchmarks/results/recovery_*.json   # BTS at recovered points
     python benchmarks/bench_tension.py --tiny --out DIR  # smoke run: 2 seeds, platens 8 x faster
+    python benchmarks/bench_tension.py --test direct --point recovery-truth   # the direct tension check instead
 
 Figures (printed, and written as ``tension.json`` into ``--out``, default benchmarks/results): the disc's sphere
 and beam counts; the seconds of one check (8 seeds, threads one per core; the packing and the first build are
@@ -26,6 +27,10 @@ similarity, as the fit does.
 truth's seeds and at its fitted point over the fit's seeds (0 .. K-1), and the fitted point's BTS error: whether a BTS
 target would have told that point from the truth (the recoveries' targets have no BTS).  Written as
 ``tension_recovered.json``; each truth's check runs once.
+
+``--test direct``: the same figures for the direct tension check (``calibrate.tension.DirectTensionCheck``: the UCS
+specimen pulled by its gripped ends, ``direct_tension_mpa``), written as ``direct_tension.json`` (or
+``direct_tension_recovery_truth.json``).
 """
 from __future__ import annotations
 
@@ -49,8 +54,10 @@ MAIN_JOB = {"youngs_modulus": 107824372417337.0, "strain_threshold": 0.004462907
 NAMES = tuple(MAIN_JOB)
 #: the log step of the forward differences
 STEP = 0.1
-#: Lac du Bonnet granite's lab BTS (MPa; calibrate.targets.ROCKS)
+#: Lac du Bonnet granite's lab BTS (MPa; calibrate.targets.ROCKS) and its lab direct tensile strength (MPa; the same
+#: source's lab average, docs/rocks.md)
 LAB_BTS_MPA = 8.8
+LAB_DIRECT_MPA = 6.9
 
 
 def read_params(path: str) -> dict:
@@ -70,6 +77,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=8, help="disorder seeds per check (0 .. K-1)")
     ap.add_argument("--threads", type=int, default=None, help="members at once (default one per core)")
     ap.add_argument("--tiny", action="store_true", help="smoke run: 2 seeds, platens 8 x faster (not quasi-static)")
+    ap.add_argument("--test", choices=("brazilian", "direct"), default="brazilian",
+                    help="the Brazilian check (default) or the direct tension check of the UCS specimen")
     ap.add_argument("--out", default=os.path.join(HERE, "results"), help="directory for tension.json")
     args = ap.parse_args(argv)
 
@@ -80,7 +89,7 @@ def main(argv=None) -> int:
     jax.config.update("jax_enable_x64", True)
     from bpmjax.scenes.ucs import load_config
     from calibrate.defaults import DEFAULT_CONFIG
-    from calibrate.tension import TensionCheck
+    from calibrate.tension import DirectTensionCheck, TensionCheck
 
     cfg = load_config(args.config or DEFAULT_CONFIG)
     if args.params:
@@ -97,14 +106,19 @@ def main(argv=None) -> int:
     seeds = list(range(2 if args.tiny else args.seeds))
     speed_factor = 8.0 if args.tiny else 1.0
     t0 = time.perf_counter()
-    check = TensionCheck(cfg, threads=args.threads)
-    check.base(values.get("diameter_ratio"))
+    direct = args.test == "direct"
+    key, label = ("direct_tension_mpa", "T") if direct else ("bts_mpa", "BTS")
+    if direct:
+        check = DirectTensionCheck(cfg, threads=args.threads)
+    else:
+        check = TensionCheck(cfg, threads=args.threads)
+        check.base(values.get("diameter_ratio"))
     build_s = time.perf_counter() - t0
 
     def one(vals, what, on=None):
         load = os.getloadavg()[0]
         r = check.run(vals, on or seeds, speed_factor=speed_factor)
-        print(f"{what}: BTS {r['bts_mpa']:.3f} +- {r['seed_spread']['bts_mpa']:.3f} MPa (sd over {len(r['seeds'])} seeds), "
+        print(f"{what}: {label} {r[key]:.3f} +- {r['seed_spread'][key]:.3f} MPa (sd over {len(r['seeds'])} seeds), "
               f"worst quasi-static error {r['quasi_static_error'] * 100:.1f} %, {r['steps']} steps, "
               f"{r['wall_seconds']:.1f} s at load {load:.2f}", flush=True)
         return {"load_avg_1min_before": load, **{k: v for k, v in r.items() if k != "units"}}
@@ -114,28 +128,32 @@ def main(argv=None) -> int:
     first = one(values, "base (compiling)")
     base = one(values, "base")
     slopes = {}
+    slope_key = f"d_log_{key.removesuffix('_mpa')}_d_log"
     for name in ("strain_threshold", "angle_threshold"):
         up = one({**values, name: values[name] * math.exp(STEP)}, f"{name} x exp({STEP})")
-        per_seed = (np.log(up["seed_metrics"]["bts_mpa"]) - np.log(base["seed_metrics"]["bts_mpa"])) / STEP
+        per_seed = (np.log(up["seed_metrics"][key]) - np.log(base["seed_metrics"][key])) / STEP
         slopes[name] = {
-            "d_log_bts_d_log": float((math.log(up["bts_mpa"]) - math.log(base["bts_mpa"])) / STEP),
+            slope_key: float((math.log(up[key]) - math.log(base[key])) / STEP),
             "per_seed_mean": float(per_seed.mean()),
             "per_seed_sd": float(per_seed.std(ddof=1)) if len(per_seed) > 1 else 0.0,
             "check": up,
         }
-        print(f"d log BTS / d log {name} = {slopes[name]['d_log_bts_d_log']:.3f} (per seed "
+        print(f"d log {label} / d log {name} = {slopes[name][slope_key]:.3f} (per seed "
               f"{slopes[name]['per_seed_mean']:.3f} +- {slopes[name]['per_seed_sd']:.3f} sd)", flush=True)
-    print(f"disc: {base['n_particles']} spheres, {base['n_beams']} beams, D {base['diameter_m'] * 1e3:.2f} mm x "
-          f"t {base['thickness_m'] * 1e3:.2f} mm; packed and built in {build_s:.1f} s; one {len(seeds)}-seed check "
-          f"{base['wall_seconds']:.1f} s (the first, compiling: {first['wall_seconds']:.1f} s); lab BTS "
-          f"{LAB_BTS_MPA} MPa (Lac du Bonnet)")
-    payload = {"benchmark": "tension", "tiny": args.tiny, "machine": machine_info(), "config": cfg.path,
+    size = (f"cylinder D {base['diameter_m'] * 1e3:.2f} mm x H {base['height_m'] * 1e3:.2f} mm" if direct else
+            f"disc D {base['diameter_m'] * 1e3:.2f} mm x t {base['thickness_m'] * 1e3:.2f} mm")
+    print(f"{size}: {base['n_particles']} spheres, {base['n_beams']} beams; built in {build_s:.1f} s; one {len(seeds)}-seed check "
+          f"{base['wall_seconds']:.1f} s (the first, compiling: {first['wall_seconds']:.1f} s); lab {label} "
+          f"{LAB_DIRECT_MPA if direct else LAB_BTS_MPA} MPa (Lac du Bonnet)")
+    payload = {"benchmark": "direct_tension" if direct else "tension", "test": args.test, "key": key, "tiny": args.tiny, "machine": machine_info(), "config": cfg.path,
                "values": values, "seeds": seeds, "speed_factor": speed_factor, "log_step": STEP,
-               "lab_bts_mpa": LAB_BTS_MPA, "build_seconds": build_s, "first_check": first, "check": base,
+               "lab_mpa": LAB_DIRECT_MPA if direct else LAB_BTS_MPA, "lab_bts_mpa": LAB_BTS_MPA, "build_seconds": build_s, "first_check": first, "check": base,
                "slopes": slopes,
                "notes": "wall_seconds: one check of all seeds (threads one per core) on a shared machine, an upper "
                         "bound; load_avg_1min_before: the 1-minute load average before each check"}
     name = "tension_recovery_truth" if args.point == "recovery-truth" and not args.params else "tension"
+    if direct:
+        name = "direct_" + name
     save_results(name + ("_tiny" if args.tiny else ""), payload, args.out)
     return 0
 

@@ -201,10 +201,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit beam modulus and strength to a lab curve or to E / Poisson / UCS targets",
         description=(
             "Fit beam modulus, strain and angle thresholds (and the diameter ratio for Poisson's ratio) so that a "
-            "simulated UCS test (and, for a bts_mpa target, a Brazilian test) matches the lab. Inputs: a curve (CSV: "
+            "simulated UCS test (and, for a bts_mpa target, a Brazilian test; for direct_tension_mpa, a direct tension test of "
+            "the same specimen) matches the lab. Inputs: a curve (CSV: "
             "axial_strain or axial_strain_percent, axial_stress_MPa, optional lateral_strain), summary targets (TOML "
             "[targets], or KEY=VALUE pairs: young_gpa, poisson, ucs_mpa, peak_strain, bts_mpa, crack_initiation_ratio, "
-            "peak_lateral_strain (extension negative), post_peak_modulus_gpa), "
+            "peak_lateral_strain (extension negative), post_peak_modulus_gpa, direct_tension_mpa; one of bts_mpa and "
+            "direct_tension_mpa), "
             "or a shipped rock (--rock). crack_initiation_ratio (sigma_ci / UCS, in (0, 1]) is judged and reported; "
             "only the Gauss-Newton stage fits it (see docs/calibration.md). With no "
             "inputs: Lac du Bonnet granite on the default specimen. Every hard check is the mean over --seeds "
@@ -229,7 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "means of the curves' E, nu, UCS and peak strain, their standard deviation the lab scatter "
                         "in the parameters' uncertainty, and the curve term the mean curve")
     f.add_argument("--targets", help="summary targets: a TOML file ([targets] young_gpa / poisson / ucs_mpa / peak_strain / "
-                   "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa) or KEY=VALUE pairs, "
+                   "bts_mpa / crack_initiation_ratio / peak_lateral_strain / post_peak_modulus_gpa / direct_tension_mpa) or KEY=VALUE "
+                   "pairs, "
                    "e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
                    "fitted by the Gauss-Newton stage only)")
@@ -266,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--threads", type=_positive_int, default=None,
                    help="seeds run at once (default: one per core; the results do not depend on it)")
     f.add_argument("--tension-runs", type=_positive_int, default=6,
-                   help="Brazilian checks at most for a BTS target (bts_mpa: both thresholds, for BTS and UCS together; "
+                   help="tensile checks at most for a tensile target (bts_mpa: Brazilian checks; direct_tension_mpa: direct "
+                        "tension checks; both thresholds, for the tensile strength and UCS together; "
                         "its start, a step in the strain threshold, up to two in the thresholds' ratio, then Newton steps; "
                         "default 6)")
     f.add_argument("--no-uncertainty", action="store_true",

@@ -104,6 +104,7 @@ SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crac
                     "direct_tension_mpa")
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
+QS_MIN_FALL = 0.9  # a slow-down that leaves the quasi-static error above this fraction of the last one ends the retries
 MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
 # the least |d log BTS / d log strain_threshold - d log UCS / d log strain_threshold| the tension stage steps on (below
 # it the two tests see the thresholds alike and do not determine them; d log BTS / d log eps_th alone without a UCS
@@ -658,6 +659,13 @@ class Fitter:
             qs = res.summary["quasi_static_error"]
             seen.append((factor, qs))
             if not quasi_static or res.summary["quasi_static"] or attempt == QS_RETRIES:
+                break
+            if attempt and not qs < QS_MIN_FALL * seen[-2][1]:
+                # slower platens did not lower the error: it is not a dynamic offset (found on the default specimen at
+                # a strain threshold x 0.37 of the main job's: 6.7, 5.4, 6.0 % at x1, x0.42, x0.16 of the speed), and
+                # a still slower float32 platen stops on the rounding of its positions (x0.04: "energy growth" at step 4)
+                self.log(f"{source}: slower platens did not lower the platen stresses' difference ({seen[-2][1] * 100:.1f} "
+                         f"-> {qs * 100:.1f} %): it is not a dynamic offset; this check is kept as not quasi-static")
                 break
             new = self._slower(seen, factor)
             self.log(f"{source}: not quasi-static (platen stresses differ by {qs * 100:.1f} %, limit "

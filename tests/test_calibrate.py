@@ -363,6 +363,34 @@ def test_checks_are_quasi_static_and_the_best_one_is_returned(specimen):
     assert final3.summary == f.hard_run(good["values"], state.speed_factor).summary
 
 
+class _StaticOffset(_StandIn):
+    """A stand-in whose platen stresses differ by 6 % whatever the speed: not a dynamic offset."""
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        self.summary.update(quasi_static_error=0.06, quasi_static=False)
+
+
+def test_a_check_whose_error_does_not_fall_with_the_speed_is_not_slowed_again(specimen):
+    """Found with a direct tension target far below the model's reach (the main job's targets and 6.9 MPa): at a low
+    strain threshold the UCS check's platen stresses differed by 6.7, 5.4 and 6.0 % at x1, x0.42 and x0.16 of the
+    speed, and the next slow-down (x0.04) stopped the float32 run on the rounding of its positions (exit 3).  A
+    slow-down that does not lower the error by a tenth (QS_MIN_FALL) ends the retries: one slower run per point, the
+    check kept as not quasi-static and the fit's outcome a miss, not a crash."""
+    from calibrate.fit import QS_MIN_FALL, initial_state
+
+    assert QS_MIN_FALL == 0.9
+    lines = []
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=1, stand_in=_StaticOffset)
+    f.log = lines.append
+    state, _ = f.fit_scales(initial_state(f.values))
+    # scale run 1 at the config's speed; scale run 2 at it, then once slower (the error 6 % again): no third run
+    assert f.calls == 3 and state.simulations == 3
+    assert sum("run again" in line for line in lines) == 1
+    assert not state.converged and not any(c["quasi_static"] for c in state.checks)
+    assert any("not a dynamic offset" in line for line in lines)
+
+
 def test_a_fit_that_misses_says_so(specimen):
     """One scaling run cannot meet a far target: not converged, and the score says how far (x tolerance)."""
     from calibrate.fit import best_check, initial_state
