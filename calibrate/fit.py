@@ -608,7 +608,7 @@ class Fitter:
 
     @property
     def tension_on(self) -> bool:
-        """Whether every hard check includes the Brazilian check: a judged BTS target, from the tension stage on."""
+        """Whether every hard check includes the tensile check: a judged tensile target, from the tension stage on."""
         return self._tension_stage and self.tension_key in self._judged()
 
     def seeds(self) -> list:
@@ -959,7 +959,7 @@ class Fitter:
 
         The same stage fits a direct tension target (``direct_tension_mpa``, ``tension_key``) with the direct tension
         check in the Brazilian check's place: there the first probe's slope is the test's own (measured at the
-        recovery's truth: d log T / d log eps_th 0.76, against BTS's 0.015), so the two tests determine the two
+        recovery's truth, 8 seeds: d log T / d log eps_th 0.975, against BTS's 0.015), so the two tests determine the two
         thresholds where BTS and UCS did not."""
         state = state._replace(stage="tension")
         self._tension_stage = True

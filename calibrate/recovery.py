@@ -43,7 +43,7 @@ CURVE_KEYS = ("young_gpa", "ucs_mpa", "peak_strain")
 #: to meet the UCS figures: at the default specimen's recovered points BTS was 15-27 % below the truth's, at the one
 #: recovered within 10 % +4.5 % (``bench_tension.py --recovered``).  The direct tensile strength (``direct_tension_mpa``,
 #: ``calibrate.tension.DirectTensionCheck`` on the fit's own specimen) is the tensile target that sees eps_th: d log T /
-#: d log eps_th = 0.76 at the same truth (one seed).  One tensile key per recovery, as per fit.
+#: d log eps_th = 0.975 at the same truth (8 seeds).  One tensile key per recovery, as per fit.
 TARGET_KEYS = KEYS + TENSILE
 #: the report's entry for the tensile target's truth and fitted figures
 TENSILE_REPORT = {"bts_mpa": "bts", "direct_tension_mpa": "direct_tension"}

@@ -42,15 +42,16 @@ from bpmjax.scenes.ucs import candidate_params
 from .ensemble import SeedEnsemble
 
 FEATURES = ("young", "poisson", "ucs_mpa", "peak_strain", "crack_initiation_ratio", "bts_mpa", "peak_lateral_strain",
-            "post_peak_modulus_gpa")
+            "post_peak_modulus_gpa", "direct_tension_mpa")
 #: the target (``SummaryTargets`` attribute) of each feature that has one
 TARGET_OF = {"young": "young_gpa", "poisson": "poisson", "ucs_mpa": "ucs_mpa", "peak_strain": "peak_strain",
              "crack_initiation_ratio": "crack_initiation_ratio", "bts_mpa": "bts_mpa",
-             "peak_lateral_strain": "peak_lateral_strain", "post_peak_modulus_gpa": "post_peak_modulus_gpa"}
+             "peak_lateral_strain": "peak_lateral_strain", "post_peak_modulus_gpa": "post_peak_modulus_gpa",
+             "direct_tension_mpa": "direct_tension_mpa"}
 #: the row of S of each target key
 ROW = {TARGET_OF[f]: i for i, f in enumerate(FEATURES)}
 #: features that scale with the beam modulus (stresses and moduli); the rest do not move with it
-STRESSES = ("young", "ucs_mpa", "bts_mpa", "post_peak_modulus_gpa")
+STRESSES = ("young", "ucs_mpa", "bts_mpa", "post_peak_modulus_gpa", "direct_tension_mpa")
 STEP = 0.1  # log step of the differences (forward: +h; central: +-h)
 SCHEMES = ("central", "forward")
 CURVE_SCHEME = "central"  # the default of mean_curve_derivative (measured better, see the module docstring)
@@ -69,11 +70,13 @@ def _values(summary: dict, young_key: str, per_seed: bool):
         # the lateral strain at the peak is extension negative: its magnitude, so that its log is defined
         cols = [np.asarray(sm[young_key]), np.asarray(sm["poisson"]), ucs, np.asarray(sm["peak_strain"]),
                 np.asarray(sm["crack_initiation_mpa"]) / ucs, np.asarray(sm.get("bts_mpa", nan)),
-                -np.asarray(sm.get("peak_lateral_strain", nan), float), np.asarray(sm.get("post_peak_modulus_gpa", nan), float)]
+                -np.asarray(sm.get("peak_lateral_strain", nan), float), np.asarray(sm.get("post_peak_modulus_gpa", nan), float),
+                np.asarray(sm.get("direct_tension_mpa", nan), float)]
         return np.stack(cols, axis=1)
     return np.array([summary[young_key], summary["poisson"], summary["ucs_mpa"], summary["peak_strain"],
                      summary["crack_initiation_mpa"] / summary["ucs_mpa"], summary.get("bts_mpa", math.nan),
-                     -summary.get("peak_lateral_strain", math.nan), summary.get("post_peak_modulus_gpa", math.nan)], float)
+                     -summary.get("peak_lateral_strain", math.nan), summary.get("post_peak_modulus_gpa", math.nan),
+                     summary.get("direct_tension_mpa", math.nan)], float)
 
 
 def features(summary: dict, young_key: str = "young_gpa") -> dict:

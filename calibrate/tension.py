@@ -320,8 +320,8 @@ class DirectTensionCheck:
     pulled by its gripped ends), with the same interface as :class:`TensionCheck` (``run(values, seeds)``).
 
     Where the Brazilian disc of the calibration's particle size crushes under its platens on the bending term (it
-    sees the angle threshold only), this test stretches every beam: at the recovery's truth d log T / d log eps_th
-    = 0.76 and d log T / d log theta_th = 0.04 (docs/tension.md).  Each candidate is the scene's own build at the
+    sees the angle threshold only), this test stretches every beam: at the recovery's truth (8 seeds) d log T / d log
+    eps_th = 0.975 and d log T / d log theta_th = 0.125 (docs/tension.md).  Each candidate is the scene's own build at the
     candidate's values (the config's [beams] replaced: its time step is chosen for it), the grips at DIRECT_SPEED x
     sqrt(E_b / REFERENCE_MODULUS), the config's precision; each seed has the Weibull draws of ``[beams] seed = s``
     (``calibrate.ensemble.seed_model``), in a pool of threads (``threads``, default one per core)."""

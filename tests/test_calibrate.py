@@ -1169,8 +1169,8 @@ def test_the_gauss_newton_stage_starts_from_its_least_cost_check(specimen):
 
 
 class _StandInDirectTension:
-    """The direct tension check in closed form, as measured at the recovery's truth (d log T / d log eps_th 0.76,
-    theta_th 0.04): T = 60 MPa x (E_b / e0) x (eps_th / s0)^0.9 x (theta_th / t0)^0.1 (threshold scaling: the exponents
+    """The direct tension check in closed form, as measured at the recovery's truth (d log T / d log eps_th 0.975,
+    theta_th 0.125): T = 60 MPa x (E_b / e0) x (eps_th / s0)^0.9 x (theta_th / t0)^0.1 (threshold scaling: the exponents
     sum to 1), quasi-static."""
 
     def __init__(self, e0, s0, t0):
@@ -1187,10 +1187,11 @@ def test_a_direct_tension_target_sets_the_strain_threshold_the_crushing_disc_doe
     """The same start as the crushing disc's fit (eps_th x 2, UCS seeing the angle threshold alone): with a direct
     tension target in BTS's place the tension stage's first probe measures the test's slope in eps_th (0.9 here), the
     two tests' slopes differ by more than MIN_TENSION_SLOPE, and Newton steps on (T, UCS) land on the truth.  The
-    report names the target's slope; the check is the direct tension one (``Fitter.tension_key``)."""
+    report names the target's slope; the check is the direct tension one (``Fitter.tension_key``); the Laplace
+    covariance has its row."""
     targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, direct_tension_mpa=60.0,
                              tolerance={"young_gpa": 0.005, "ucs_mpa": 0.005, "direct_tension_mpa": 0.005})
-    f = _stand_in_fitter(specimen, targets, runs=4)
+    f = _stand_in_fitter(specimen, targets, runs=4, uncertainty=True)
     assert f.tension_key == "direct_tension_mpa"
     truth = dict(f.values)
     f._tension = _StandInDirectTension(truth["youngs_modulus"], truth["strain_threshold"], truth["angle_threshold"])
@@ -1202,6 +1203,8 @@ def test_a_direct_tension_target_sets_the_strain_threshold_the_crushing_disc_doe
     m = summary["metrics"]["direct_tension_mpa"]
     assert m["status"] == "within tolerance"
     assert m["d_log_direct_tension_d_log_strain_threshold"] == pytest.approx(0.9, abs=0.05)
+    # the uncertainty stage has the target's row (calibrate.sensitivity): with it, both thresholds are determined
+    assert params["strain_threshold"]["identifiable"] and params["angle_threshold"]["identifiable"]
 
 
 def test_a_fit_takes_one_tensile_target():

@@ -41,8 +41,8 @@ def test_the_beam_modulus_column_is_similarity():
     base = {"young_gpa": 50.0, "poisson": 0.2, "ucs_mpa": 150.0, "peak_strain": 0.004, "crack_initiation_mpa": 60.0}
     up = dict(base, ucs_mpa=150.0 * math.exp(0.1 * 0.9), peak_strain=0.004 * math.exp(0.1 * 0.8))
     S = sens.sensitivity(base, {"strain_threshold": up}, ["youngs_modulus", "strain_threshold"])
-    # E, UCS, BTS and the post-peak modulus scale with E_b; strains and ratios do not
-    np.testing.assert_allclose(S[:, 0], [1, 0, 1, 0, 0, 1, 0, 1])
+    # E, UCS, BTS, the post-peak modulus and the direct tensile strength scale with E_b; strains and ratios do not
+    np.testing.assert_allclose(S[:, 0], [1, 0, 1, 0, 0, 1, 0, 1, 1])
     ucs, peak, ci = (sens.FEATURES.index(f) for f in ("ucs_mpa", "peak_strain", "crack_initiation_ratio"))
     assert S[ucs, 1] == pytest.approx(0.9) and S[peak, 1] == pytest.approx(0.8)
     assert S[ci, 1] == pytest.approx(-0.9)  # sigma_ci unchanged, UCS up: the ratio falls as UCS rises

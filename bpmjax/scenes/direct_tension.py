@@ -3,8 +3,8 @@
 The test that determines the beams' strain threshold.  On the calibration's particle size the UCS test and
 the Brazilian disc both fail on the bending term of the breakage measure (the disc crushes under a platen;
 docs/brazilian.md), so neither sees eps_th; here every beam is stretched, and the strength follows eps_th.
-Measured at the recovery's truth on the calibration's 412-sphere cylinder (float64, seed 0; docs/tension.md):
-d log T / d log eps_th = 0.76 and d log T / d log theta_th = 0.04, against 0.015 and 0.96 for BTS.
+Measured at the recovery's truth on the calibration's 412-sphere cylinder (float32, 8 seeds; docs/tension.md):
+d log T / d log eps_th = 0.975 and d log T / d log theta_th = 0.125, against 0.015 and 0.96 for BTS.
 
 A scene is a plan and one measurement.  The plan (:func:`tension_plan`): the UCS config's specimen (a
 cylinder with its axis along z, the same file ``bpmjax ucs`` tests) and bonding; the particles whose centre
