@@ -647,11 +647,12 @@ class Fitter:
         speed is kept for the rest of the fit (``state.speed_factor``).  Without ``quasi_static`` the run
         is at ``state.speed_factor`` as it is (it scores as not quasi-static when it is not).  Every check
         is scored (``score``) and kept in ``state.checks``."""
-        factor = state.speed_factor
+        factor = start = state.speed_factor
         seen = [(c["speed_factor"], c["quasi_static_error"]) for c in state.checks[-1:]
-                if not c["quasi_static"] and c["speed_factor"] == factor]
+                if not c["quasi_static"] and c["speed_factor"] == factor and not c.get("static_offset")]
         if quasi_static and seen:
             factor = self._slower(seen, factor)
+        static = False  # slowing down did not lower the error
         for attempt in range(QS_RETRIES + 1):
             res = self.hard_run(values, factor)
             n = 1 + self._count_tension(values)  # the Brazilian check counts as a run of its own
@@ -664,8 +665,11 @@ class Fitter:
                 # slower platens did not lower the error: it is not a dynamic offset (found on the default specimen at
                 # a strain threshold x 0.37 of the main job's: 6.7, 5.4, 6.0 % at x1, x0.42, x0.16 of the speed), and
                 # a still slower float32 platen stops on the rounding of its positions (x0.04: "energy growth" at step 4)
+                # (and the next one at x0.16 stopped at step 10): so the fit goes on at the speed it had before
                 self.log(f"{source}: slower platens did not lower the platen stresses' difference ({seen[-2][1] * 100:.1f} "
-                         f"-> {qs * 100:.1f} %): it is not a dynamic offset; this check is kept as not quasi-static")
+                         f"-> {qs * 100:.1f} %): it is not a dynamic offset; this check is kept as not quasi-static, "
+                         f"and the next ones run at x{start:.3g} of the config's speed again")
+                static = True
                 break
             new = self._slower(seen, factor)
             self.log(f"{source}: not quasi-static (platen stresses differ by {qs * 100:.1f} %, limit "
@@ -673,7 +677,11 @@ class Fitter:
             factor = new
         state = state._replace(speed_factor=factor)
         self._results[source] = res
-        return self._add_check(state, values, res.summary, source), res
+        state = self._add_check(state, values, res.summary, source)
+        if static:
+            state.checks[-1]["static_offset"] = True
+            state = state._replace(speed_factor=start)
+        return state, res
 
     @staticmethod
     def _slower(seen, factor):

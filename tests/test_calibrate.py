@@ -387,6 +387,9 @@ def test_a_check_whose_error_does_not_fall_with_the_speed_is_not_slowed_again(sp
     # scale run 1 at the config's speed; scale run 2 at it, then once slower (the error 6 % again): no third run
     assert f.calls == 3 and state.simulations == 3
     assert sum("run again" in line for line in lines) == 1
+    # the slower speed did not help, so it is not kept (measured: the next check at x0.16 stopped on the rounding of
+    # its float32 positions at step 10)
+    assert state.speed_factor == 1.0 and state.checks[-2]["static_offset"]
     assert not state.converged and not any(c["quasi_static"] for c in state.checks)
     assert any("not a dynamic offset" in line for line in lines)
 
