@@ -105,6 +105,12 @@ SIMILAR_STRESSES = ("young_gpa", "young_secant_gpa", "ucs_mpa", "bts_mpa", "crac
 QS_TARGET = 0.8 * QS_WARN  # a hard check that failed the quasi-static test is rerun aiming at this error
 QS_RETRIES = 3
 QS_MIN_FALL = 0.9  # a slow-down that leaves the quasi-static error above this fraction of the last one ends the retries
+# the slowest float32 UCS check: its top platen moves this many float32 spacings of the specimen's coordinates per step.
+# Measured on the default specimen (12 mm x 24 mm, spacing 1.86e-9 m at 24 mm) at diameter ratio 0.3275 (the main job's
+# Poisson point): 0.96 spacings per step ran (x0.158 of the config's speed), 0.33 and 0.25 (x0.054, x0.042) stopped on
+# "energy growth" at steps 5 and 4: the rounding of the positions heats the specimen faster than the platen works on it
+# (as the Brazilian disc's, docs/brazilian.md)
+MIN_TRAVEL_SPACINGS = 0.8
 MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a factor 2)
 # the least |d log BTS / d log strain_threshold - d log UCS / d log strain_threshold| the tension stage steps on (below
 # it the two tests see the thresholds alike and do not determine them; d log BTS / d log eps_th alone without a UCS
@@ -651,7 +657,7 @@ class Fitter:
         seen = [(c["speed_factor"], c["quasi_static_error"]) for c in state.checks[-1:]
                 if not c["quasi_static"] and c["speed_factor"] == factor and not c.get("static_offset")]
         if quasi_static and seen:
-            factor = self._slower(seen, factor)
+            factor = max(self._slower(seen, factor), min(factor, self.slowest_speed_factor(values)))
         static = False  # slowing down did not lower the error
         for attempt in range(QS_RETRIES + 1):
             res = self.hard_run(values, factor)
@@ -671,7 +677,13 @@ class Fitter:
                          f"and the next ones run at x{start:.3g} of the config's speed again")
                 static = True
                 break
-            new = self._slower(seen, factor)
+            new = max(self._slower(seen, factor), self.slowest_speed_factor(values))
+            if not new < factor:
+                self.log(f"{source}: not quasi-static (platen stresses differ by {qs * 100:.1f} %), and the platens cannot "
+                         f"go slower in float32 (at x{factor:.3g} of the config's speed they move "
+                         f"{MIN_TRAVEL_SPACINGS:g} spacings of its coordinates per step or less); this check is kept as "
+                         f"not quasi-static (a float64 config, [simulation] precision, can go slower)")
+                break
             self.log(f"{source}: not quasi-static (platen stresses differ by {qs * 100:.1f} %, limit "
                      f"{QS_WARN * 100:.0f} %): platen speed x{new:.3g} of the config's, run again")
             factor = new
@@ -682,6 +694,17 @@ class Fitter:
             state.checks[-1]["static_offset"] = True
             state = state._replace(speed_factor=start)
         return state, res
+
+    def slowest_speed_factor(self, values: dict) -> float:
+        """The lowest platen speed factor whose float32 UCS check at ``values`` resolves its platen's motion: the top
+        platen moving MIN_TRAVEL_SPACINGS float32 spacings of the specimen's largest coordinate per step (speed x dt
+        does not depend on the candidate: similarity); 0 for a float64 config."""
+        setup = self.ucs_setup(values, "hard", 1.0)
+        x = np.asarray(setup.state.position)
+        if x.dtype != np.float32:
+            return 0.0
+        spacing = float(np.spacing(np.max(np.abs(x))))
+        return MIN_TRAVEL_SPACINGS * spacing / (setup.speed * float(setup.params.dt))
 
     @staticmethod
     def _slower(seen, factor):

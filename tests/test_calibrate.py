@@ -394,6 +394,30 @@ def test_a_check_whose_error_does_not_fall_with_the_speed_is_not_slowed_again(sp
     assert any("not a dynamic offset" in line for line in lines)
 
 
+def test_a_float32_check_is_not_slowed_below_what_float32_resolves(specimen):
+    """Found with the same out-of-reach target: the next point's check, 12 % at the config's speed and 6.0 % at x0.16,
+    was slowed to x0.054, where its float32 platen moved 0.33 spacings of its coordinates per step, and the run stopped
+    on "energy growth" at step 5 (exit 3).  The slow-downs stop at ``slowest_speed_factor`` (the platen moving
+    MIN_TRAVEL_SPACINGS spacings per step): the check is kept as not quasi-static, and the log says why."""
+    from calibrate.fit import MIN_TRAVEL_SPACINGS, initial_state
+
+    lines = []
+    f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=1)
+    f.log = lines.append
+    assert f.slowest_speed_factor(f.values) == 0.0  # these tests' config is float64: no floor
+    f32 = Fitter(f.targets, config=replace_config(f.base_config, {"simulation": {"precision": "float32"}}),
+                 specimen=specimen, log=lambda *a: None)
+    setup = f32.ucs_setup(f32.values)
+    x = np.asarray(setup.state.position)
+    travel = f32.slowest_speed_factor(f32.values) * setup.speed * float(setup.params.dt)  # m per step at the floor
+    assert x.dtype == np.float32
+    assert travel == pytest.approx(MIN_TRAVEL_SPACINGS * float(np.spacing(np.max(np.abs(x)))), rel=1e-6)
+    f.slowest_speed_factor = lambda values: 0.5  # the stand-in's error (0.2 x the factor) needs x0.2
+    state, _ = f.fit_scales(initial_state(f.values))
+    assert min(c["speed_factor"] for c in state.checks) == 0.5 and not state.converged
+    assert any("cannot go slower in float32" in line for line in lines)
+
+
 def test_a_fit_that_misses_says_so(specimen):
     """One scaling run cannot meet a far target: not converged, and the score says how far (x tolerance)."""
     from calibrate.fit import best_check, initial_state
