@@ -222,7 +222,7 @@ def summarize(setup: TensionSetup, curve: dict, steps: int, wall_seconds: float,
         "parameters": {sec: dict(vals) for sec, vals in setup.config.sections.items()},
         "units": ("direct_tension_mpa and largest_stress_mpa MPa (the mean of the two grips' axial loads over pi D^2 / 4 "
                   "at the largest; null when the run ended at a limit before the peak: peak_reached false, see end), "
-                  "peak_strain and largest_strain the top grip's travel / H0, young_secant_gpa GPa (secant to half the "
+                  "peak_strain and largest_strain the grips' separation growth / H0, young_secant_gpa GPa (secant to half the "
                   "peak), diameter_m and height_m m, dt_s and wall_seconds s, speed_m_s m/s; quasi_static_error and "
                   "broken_fraction fractions"),
     }
