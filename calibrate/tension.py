@@ -154,6 +154,18 @@ def precision_note(setup: bz.BrazilianSetup) -> str | None:
     return None if note is None else f"float64, since in float32 {note}"
 
 
+def add_peak_verdict(out: dict, per: list, seeds) -> dict:
+    """Into a check's summary ``out``: ``seed_peak_reached`` (each member's summary in ``per`` ended at its stop
+    criterion), ``peak_reached`` (every one did) and, where one did not, ``status`` "no peak (seeds [...]): ..." with
+    the first such seed's own status.  Returns ``out``."""
+    out["seed_peak_reached"] = [bool(p["peak_reached"]) for p in per]
+    out["peak_reached"] = all(out["seed_peak_reached"])
+    if not out["peak_reached"]:
+        late = [s for s, ok in zip(seeds, out["seed_peak_reached"]) if not ok]
+        out["status"] = f"no peak (seeds {late}): seed {late[0]}'s {per[out['seed_peak_reached'].index(False)]['status']}"
+    return out
+
+
 def require_x64(why: str):
     """A float64 model needs 64-bit JAX; without it (``jax_enable_x64`` off) the arrays would be float32.  The
     commands (``bpmjax``, ``bpmjax-calibrate``) turn it on; a script must (``jax.config.update("jax_enable_x64",
@@ -292,12 +304,7 @@ class TensionCheck:
         out["budget_travel_mm"] = travel * 1e3
         out["precision"] = str(np.dtype(setup.model.spec.dtype))
         out["precision_note"] = self.precision_note if out["precision"] != self.config["simulation"]["precision"] else None
-        out["seed_peak_reached"] = [bool(p["peak_reached"]) for p in per]
-        out["peak_reached"] = all(out["seed_peak_reached"])
-        if not out["peak_reached"]:
-            late = [s for s, ok in zip(seeds, out["seed_peak_reached"]) if not ok]
-            first = per[out["seed_peak_reached"].index(False)]
-            out["status"] = f"no peak (seeds {late}): seed {late[0]}'s {first['status']}"
+        add_peak_verdict(out, per, seeds)
         out["wall_seconds"] = wall
         out["units"] = ("bts_mpa MPa (2 P_max / (pi D t)), forces kN, displacements mm, lengths m, dt_s and "
                         "wall_seconds s, speed_m_s m/s; metrics: means over the seeds of each seed's metric; "
@@ -373,11 +380,7 @@ class DirectTensionCheck:
         out["steps"] = max(out["seed_steps"])
         out["precision"] = str(np.dtype(setup.model.spec.dtype))
         out["precision_note"] = None
-        out["seed_peak_reached"] = [bool(p["peak_reached"]) for p in per]
-        out["peak_reached"] = all(out["seed_peak_reached"])
-        if not out["peak_reached"]:
-            late = [s for s, ok in zip(seeds, out["seed_peak_reached"]) if not ok]
-            out["status"] = f"no peak (seeds {late}): seed {late[0]}'s {per[out['seed_peak_reached'].index(False)]['status']}"
+        add_peak_verdict(out, per, seeds)
         out["wall_seconds"] = time.perf_counter() - t0
         out["units"] = ("direct_tension_mpa MPa, peak_strain the grips' separation growth / H0, young_secant_gpa GPa, "
                         "lengths m, dt_s and wall_seconds s, speed_m_s m/s; metrics: means over the seeds of each "

@@ -127,3 +127,31 @@ def test_bad_input_names_the_file_and_key(small, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "bad.toml" in err and "speed" in err
+
+
+def test_the_calibration_check_is_the_command_run_seed_by_seed(small, tmp_path):
+    """Two roads to one number: the calibration's direct tension check (``calibrate.tension.DirectTensionCheck``: the
+    config's candidate values, each seed's Weibull draws put into one build) over seeds 0 and 1, against
+    `bpmjax direct-tension` run once per seed with ``[beams] seed = s`` in its config file; the check's mean is the
+    mean of the two commands' strengths."""
+    from calibrate.tension import DIRECT_SPEED, DirectTensionCheck, REFERENCE_MODULUS
+
+    cfg = load_config(str(small["config"]))
+    beams = cfg["beams"]
+    values = {k: float(beams[k]) for k in ("youngs_modulus", "strain_threshold", "angle_threshold", "weibull_modulus",
+                                           "diameter_ratio")}
+    assert DIRECT_SPEED * math.sqrt(values["youngs_modulus"] / REFERENCE_MODULUS) == pytest.approx(0.05)  # SMALL's speed
+    check = DirectTensionCheck(cfg, threads=1)
+    out = check.run(values, [0, 1])
+    assert out["peak_reached"] and out["quasi_static"]
+    strengths = []
+    for seed in (0, 1):
+        path = tmp_path / f"seed{seed}.toml"
+        path.write_text(SMALL + f"\n[beams]\nseed = {seed}\n")
+        rc = cli_main(["direct-tension", "--config", str(path), "--out", str(tmp_path / f"out{seed}"), "--quiet"])
+        assert rc == 0
+        with open(tmp_path / f"out{seed}" / "summary.json") as fh:
+            strengths.append(json.load(fh)["direct_tension_mpa"])
+    assert strengths[0] != strengths[1]  # the seeds' draws differ
+    np.testing.assert_allclose(out["seed_metrics"]["direct_tension_mpa"], strengths, rtol=1e-6)
+    assert out["direct_tension_mpa"] == pytest.approx(np.mean(strengths), rel=1e-6)
