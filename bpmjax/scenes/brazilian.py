@@ -58,8 +58,8 @@ from bpmjax.io.plots import save_figure, subplots
 from bpmjax.packing.specimen import Specimen, pack, read_specimen
 from bpmjax.scenes.metrics import CI_FRACTION
 from bpmjax.scenes.plan import Plan, build
-from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, QuasiStaticError, UCSConfig, config_toml,
-                               contact_modulus, judge_quasi_static, softened, write_curve)
+from bpmjax.scenes.ucs import (N_PLATENS, UCS_SCHEMA, PeakWatch, QuasiStaticError, UCSConfig, config_toml,
+                               contact_modulus, judge_quasi_static, write_curve)
 
 #: the command's exit code of a test that did not reach its goal (as ``bpmjax ucs``): not quasi-static, or no peak
 EXIT_NOT_QUASI_STATIC = 4
@@ -504,7 +504,7 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
     travel_steps = setup.steps_to(ld["strain_limit"] * setup.diameter)
     max_steps = min(travel_steps, int(np.ceil(ld["max_steps"] / every) * every))
     points: list[CurvePoint] = []
-    peak = [0.0, 0.0]  # force (N), displacement (m)
+    peak = PeakWatch(ld["stop_fraction"])  # force (N), displacement (m)
     writer = None
     if out_dir is not None and write_h5:
         writer = RunWriter(out_dir, setup.model, cfg.text or config_toml(cfg), wall_names=["bottom", "top"])
@@ -517,19 +517,13 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
     def on_chunk(s, meas):
         p = curve_point(setup, meas, s)
         points.append(p)
-        force = 0.5 * (p.force_top + p.force_bottom)
-        if force > peak[0]:
-            peak[:] = [force, p.displacement]
-        return (f"travel={p.displacement * 1e3:.4f} mm force={force / 1e3:.3f} kN peak={peak[0] / 1e3:.3f} kN "
+        force = peak.see(0.5 * (p.force_top + p.force_bottom), p.displacement)
+        return (f"travel={p.displacement * 1e3:.4f} mm force={force / 1e3:.3f} kN peak={peak.value / 1e3:.3f} kN "
                 f"broken={int(p.broken)}")
-
-    fired = [False]  # the stop criterion ended the run (else it ended at max_steps or the travel limit)
 
     def until(s, meas):
         p = points[-1]
-        force = 0.5 * (p.force_top + p.force_bottom)
-        fired[0] = p.displacement > peak[1] and bool(softened(force, p.broken, peak[0], ld["stop_fraction"]))
-        return fired[0]
+        return peak.failed(0.5 * (p.force_top + p.force_bottom), p.displacement, p.broken)
 
     try:
         res = runner.run(setup.model, setup.params, setup.state, max_steps, every,
@@ -554,7 +548,7 @@ def run_brazilian(setup: BrazilianSetup, out_dir: str | None = None, progress: b
             writer.abort()
         raise
     curve = curve_columns(setup, points)
-    end = RUN_ENDS[0] if fired[0] else ("travel limit" if res.steps >= travel_steps else "step limit")
+    end = RUN_ENDS[0] if peak.fired else ("travel limit" if res.steps >= travel_steps else "step limit")
     summary = summarize(setup, curve, res.steps, res.wall_seconds, res.state, end=end)
     message = judge_quasi_static(summary, "Brazilian test: top and bottom platen forces", setup.speed, quasi_static)
     if not summary["peak_reached"]:

@@ -45,8 +45,8 @@ from bpmjax.io.output import prepare_out_dir
 from bpmjax.io.plots import save_figure, subplots
 from bpmjax.scenes.brazilian import RUN_ENDS, loading_window, quasi_static_error
 from bpmjax.scenes.plan import Plan, build
-from bpmjax.scenes.ucs import (QuasiStaticError, UCSConfig, judge_quasi_static, load_config, load_specimen,
-                               resolution_warning, softened, specimen_size, write_curve)
+from bpmjax.scenes.ucs import (PeakWatch, QuasiStaticError, UCSConfig, judge_quasi_static, load_config, load_specimen,
+                               resolution_warning, specimen_size, write_curve)
 
 #: the command's exit code of a test that did not reach its goal (as ``bpmjax ucs``): not quasi-static, or no peak
 EXIT_NOT_QUASI_STATIC = 4
@@ -249,29 +249,24 @@ def run_tension(setup: TensionSetup, out_dir: str | None = None, progress: bool 
     travel_steps = setup.steps_to(ld["strain_limit"] * setup.height)
     max_steps = min(travel_steps, int(np.ceil(ld["max_steps"] / every) * every))
     points: list[CurvePoint] = []
-    peak = [0.0, 0.0]  # force (N), travel (m)
-    fired = [False]
+    peak = PeakWatch(ld["stop_fraction"])  # force (N), travel (m)
 
     def on_chunk(s, meas):
         p = curve_point(setup, meas)
         points.append(p)
-        force = 0.5 * (p.force_top + p.force_bottom)
-        if force > peak[0]:
-            peak[:] = [force, p.travel]
+        force = peak.see(0.5 * (p.force_top + p.force_bottom), p.travel)
         return (f"strain={p.travel / setup.height:.3e} stress={force / setup.area / 1e6:.2f} MPa "
-                f"peak={peak[0] / setup.area / 1e6:.2f} MPa broken={int(p.broken)}")
+                f"peak={peak.value / setup.area / 1e6:.2f} MPa broken={int(p.broken)}")
 
     def until(s, meas):
         p = points[-1]
-        force = 0.5 * (p.force_top + p.force_bottom)
-        fired[0] = p.travel > peak[1] and bool(softened(force, p.broken, peak[0], ld["stop_fraction"]))
-        return fired[0]
+        return peak.failed(0.5 * (p.force_top + p.force_bottom), p.travel, p.broken)
 
     res = runner.run(setup.model, setup.params, setup.state, max_steps, every, on_chunk=on_chunk, until=until,
                      progress=progress, keep_frames=False, description="direct tension",
                      critical_time_step=setup.critical_time_step["critical"])
     curve = curve_columns(setup, points)
-    end = RUN_ENDS[0] if fired[0] else ("travel limit" if res.steps >= travel_steps else "step limit")
+    end = RUN_ENDS[0] if peak.fired else ("travel limit" if res.steps >= travel_steps else "step limit")
     summary = summarize(setup, curve, res.steps, res.wall_seconds, end=end)
     message = judge_quasi_static(summary, "direct tension: top and bottom grip loads", setup.speed, quasi_static)
     if not summary["peak_reached"]:

@@ -651,6 +651,26 @@ class QuasiStaticError(RuntimeError):
         self.result = result
 
 
+class PeakWatch:
+    """The stop criterion of a loading test, followed chunk by chunk (the UCS, Brazilian and direct tension runs):
+    ``see(value, at)`` keeps the largest load so far (``value``) and where it was (``at``: strain or travel);
+    ``failed(value, at, broken)`` is True once the load has passed its peak and ``softened`` (``fired`` remembers it,
+    to tell a run that failed from one cut off at a limit)."""
+
+    def __init__(self, stop_fraction: float):
+        self.stop_fraction = float(stop_fraction)
+        self.value, self.at, self.fired = 0.0, 0.0, False
+
+    def see(self, value: float, at: float) -> float:
+        if value > self.value:
+            self.value, self.at = value, at
+        return value
+
+    def failed(self, value: float, at: float, broken: float) -> bool:
+        self.fired = at > self.at and bool(softened(value, broken, self.value, self.stop_fraction))
+        return self.fired
+
+
 def softened(stress, broken, peak, stop_fraction):
     """The stop criterion (scalars or arrays): beams have broken and the stress is below
     ``stop_fraction`` x the peak so far.  Broken beams are required: without them a start-up
@@ -712,7 +732,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     dt = float(setup.params.dt)
     max_steps = min(setup.steps_to(ld["strain_limit"]), int(np.ceil(ld["max_steps"] / every) * every))
     points = []
-    peak = [0.0, 0.0]  # stress, strain
+    peak = PeakWatch(ld["stop_fraction"])  # stress MPa, strain
     writer = None
     checkpoint = None
     keep = out_dir is not None and write_h5
@@ -749,10 +769,7 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
         return 0.5 * (p.stress_top + p.stress_bottom) / 1e6
 
     def track_peak(p):
-        sig = stress(p)
-        if sig > peak[0]:
-            peak[:] = [sig, p.strain]
-        return sig
+        return peak.see(stress(p), p.strain)
 
     for p in points:  # a resumed run: the peak so far, as the run tracked it
         track_peak(p)
@@ -760,11 +777,11 @@ def run_ucs(setup: UCSSetup, out_dir: str | None = None, progress: bool = False,
     def on_chunk(s, meas):
         points.append(curve_point(setup, setup.params, meas, s, xp=np))
         sig, eps = track_peak(points[-1]), points[-1].strain
-        return f"strain={eps * 100:.3f}% stress={sig:.2f} MPa peak={peak[0]:.2f} MPa broken={int(points[-1].broken)}"
+        return f"strain={eps * 100:.3f}% stress={sig:.2f} MPa peak={peak.value:.2f} MPa broken={int(points[-1].broken)}"
 
     def until(s, meas):
         p = points[-1]
-        return p.strain > peak[1] and bool(softened(stress(p), p.broken, peak[0], ld["stop_fraction"]))
+        return peak.failed(stress(p), p.strain, p.broken)
 
     def curve_so_far():
         if not points:
