@@ -65,7 +65,9 @@ def _cmd_fit(args) -> int:
     if args.targets:
         targets = targets_arg(args.targets)
     elif args.rock or not curve:
-        targets = tg.rock_targets(args.rock or DEFAULT_ROCK)
+        # the rock's direct tensile strength among them where the table has one: the tension stage fits it, or
+        # reports it out of reach with the most the model gives (a bonded-particle model's UCS / T is low)
+        targets = tg.rock_targets(args.rock or DEFAULT_ROCK, direct_tension=True)
     else:
         targets = joint or tg.targets_from_curve(curve)
     for w in getattr(curve, "warnings", ()) or ():
@@ -90,7 +92,8 @@ def _cmd_fit(args) -> int:
     fitter = Fitter(targets, curve=curve, config=cfg, specimen=specimen, options=opts)
     summary, params, _ = fitter.run(args.out, resume=args.resume, progress=not args.quiet, overwrite=args.overwrite)
     n_seeds = len(summary["seeds"])
-    print(f"{'metric':<12} {'target':>10} {'achieved':>10} {'error %':>8} {'seed sd':>9}  (hard-breakage check, "
+    w = max([12] + [len(k) for k, m in summary["metrics"].items() if m["target"] is not None])
+    print(f"{'metric':<{w}} {'target':>10} {'achieved':>10} {'error %':>8} {'seed sd':>9}  (hard-breakage check, "
           f"{'mean of ' + str(n_seeds) + ' seeds' if n_seeds > 1 else 'one seed'})")
     for k, m in summary["metrics"].items():
         if m["target"] is None:
@@ -98,7 +101,7 @@ def _cmd_fit(args) -> int:
         err = "" if m["relative_error"] is None else f"{m['relative_error'] * 100:8.2f}"
         achieved = "-" if m["achieved"] is None else f"{m['achieved']:.4g}"
         sd = f"{m['seed_spread']:9.3g}" if m.get("seed_spread") is not None else " " * 9
-        print(f"{k:<12} {m['target']:>10.4g} {achieved:>10} {err:>8} {sd}  {m.get('status', '')}")
+        print(f"{k:<{w}} {m['target']:>10.4g} {achieved:>10} {err:>8} {sd}  {m.get('status', '')}")
     for k, m in summary["metrics"].items():
         if m.get("seed_noise") is not None:
             print(f"note: {k}: {m['seed_noise']['note']}")
@@ -236,7 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "e.g. 'young_gpa=69, ucs_mpa=200, "
                    "crack_initiation_ratio=0.45' (crack_initiation_ratio: sigma_ci / UCS, dimensionless, in (0, 1]; "
                    "fitted by the Gauss-Newton stage only)")
-    f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}); list them with 'bpmjax-calibrate rocks'")
+    f.add_argument("--rock", help=f"a shipped rock (default {DEFAULT_ROCK}): its E, Poisson's ratio, UCS and, where "
+                   "published, its direct tensile strength (reported unreachable where the model's UCS / T cannot "
+                   "match the rock's); list them with 'bpmjax-calibrate rocks'")
     f.add_argument("--specimen", help="specimen HDF5 (default: packed from the config's [specimen])")
     f.add_argument("--config", help="UCS config (TOML) of the simulated test (default: calibrate/data/default.toml)")
     f.add_argument("--strain-measure", choices=("gauge", "platen"), default=None,

@@ -116,6 +116,21 @@ MAX_FEATURE_STEP = 0.7  # the most a Gauss-Newton step moves a log parameter (a 
 # it the two tests see the thresholds alike and do not determine them; d log BTS / d log eps_th alone without a UCS
 # target)
 MIN_TENSION_SLOPE = 0.1
+# The tension stage's reach probe (``Fitter._tension_reach``).  Both tests' strengths scale with both thresholds
+# (threshold scaling), so UCS / T depends on the thresholds' ratio alone; measured on the default specimen at Lac du
+# Bonnet's E and Poisson point (session 18's tension stage, 8 seeds), it rises with theta_th / eps_th and levels off:
+# 0.56, 1.08, 2.4, 3.2, 3.7, 3.5 at ratios 3.6, 9.7, 37, 215, 710 and 1850 (the last with the angle threshold at its
+# bound, where the bending term no longer breaks beams).  So the most UCS / T the model gives is near that end, and one
+# probe there tells whether the targets' ratio is within reach.  It runs when the targets' UCS / T is above
+# REACH_PROBE_RATIO x the first tension run's (below, the stage's own steps get there: the recoveries' were x2.0 and
+# x1.6).  A targets' ratio is out of reach above the probe's by more than both tolerances, the probe's quasi-static
+# errors and REACH_SCATTER, the scatter of the level end (3.2-3.7 above: +-7 % about its mean, x2 for safety).
+REACH_PROBE_RATIO = math.e
+REACH_SCATTER = 1.15
+# the probe's strain threshold: UCS / (PURE_STRAIN_UCS_PER_E x E) (the UCS target, E achieved), so that its UCS run
+# is near the target's strength and no longer than a check: with the bending term off UCS = 3.2 E eps_th, measured
+# there (59.6 MPa at eps_th 2.7e-4, E 69 GPa).  The probe's UCS / T does not depend on it (threshold scaling).
+PURE_STRAIN_UCS_PER_E = 3.2
 #: where a lab curve is compared with the simulated mean curve: these fractions of the lab's peak strain, on its rising
 #: branch.  The post-peak is left out: on the gauge (the default strain measure) the simulated strain unloads after the
 #: peak when the fracture localises outside the central half, so there stress is not a function of strain; the
@@ -128,6 +143,7 @@ PLOT_LABELS = {"young_gpa": "E", "poisson": "Poisson's ratio", "ucs_mpa": "UCS",
                "direct_tension_mpa": "direct tension"}
 #: how the tension stage's log names each tensile target's figure
 TENSILE_NAMES = {"bts_mpa": "BTS", "direct_tension_mpa": "the direct tensile strength"}
+TENSILE_SYMBOLS = {"bts_mpa": "BTS", "direct_tension_mpa": "T"}
 # the diameter ratios the Poisson stage searches (beam diameter / length; the seed article's 1/6 inside)
 # measured on the gauge, the default job's specimen gives Poisson's ratios 0.37 (1/12) to 0.24 (1/3) and 0.14 (1/2);
 # 1/2 is the stubbiest beam kept (Euler-Bernoulli beams neglect shear deformation, which grows with d/L)
@@ -729,37 +745,73 @@ class Fitter:
         (``JUDGED_ONLY``: the crack initiation ratio) enters the largest error while it is met; missed (or not
         defined) it adds 1 instead, as an unmeasured one does: the point is not met and ranks by the other
         targets, so that among the points that miss a ratio no stage aims at, the best on the others is returned."""
+        return self._score(self.score_inputs(summary), reachable)
+
+    def score_inputs(self, summary: dict) -> dict:
+        """What a hard run's score depends on, kept with its check (``_add_check``) so that every check can be scored
+        again when the judged targets change (``rescored``: a tensile target found out of reach): the achieved figure
+        of each target (None for a tensile one whose test did not run at the point) and the run's verdicts."""
+        achieved = {k: None if (k in TENSILE and k not in summary) else self.achieved(summary, k) for k in METRICS}
+        return {"achieved": achieved, "peak_reached": summary.get("peak_reached"),
+                "curve_rms_fraction": summary.get("curve_rms_fraction"),
+                "quasi_static": bool(summary.get("quasi_static", True)),
+                "quasi_static_error": float(summary.get("quasi_static_error", 0.0)),
+                "tension_quasi_static": bool(summary.get("tension_quasi_static", True)),
+                "tension_quasi_static_error": float(summary.get("tension_quasi_static_error", 0.0))}
+
+    def _score(self, inputs: dict, reachable=None) -> float:
+        """``score`` from a check's ``score_inputs``."""
         worst, unmeasured = 0.0, False
+        achieved = inputs["achieved"]
         for key in self._judged(reachable):
-            if key in TENSILE and key not in summary:  # its test not run at this point (before the tension
-                unmeasured = True                         # stage): ranked after every measured miss
+            if achieved.get(key) is None:  # its test not run at this point (before the tension stage): ranked
+                unmeasured = True          # after every measured miss
                 continue
-            err = abs(self.achieved(summary, key) / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
+            err = abs(achieved[key] / getattr(self.targets, key) - 1.0) / _tolerance(self.targets, key)
             if key in JUDGED_ONLY and not err <= 1.0:  # missed or NaN: not met, ranked by the rest
                 unmeasured = True
                 continue
             worst = max(worst, err if math.isfinite(err) else math.inf)
-        if summary.get("peak_reached") is False:  # its UCS and peak strain are lower bounds: not met, ranked after
+        if inputs["peak_reached"] is False:  # its UCS and peak strain are lower bounds: not met, ranked after
             unmeasured = True
         if self.curve_judged:
-            if "curve_rms_fraction" not in summary:  # a check without its curve: ranked after every measured one
+            if inputs["curve_rms_fraction"] is None:  # a check without its curve: ranked after every measured one
                 unmeasured = True
             else:
-                err = summary["curve_rms_fraction"] / self.options.curve_tolerance
+                err = inputs["curve_rms_fraction"] / self.options.curve_tolerance
                 worst = max(worst, err if math.isfinite(err) else math.inf)
-        if not summary.get("quasi_static", True):
-            worst = max(worst, 1.0 + summary["quasi_static_error"])
-        if not summary.get("tension_quasi_static", True):
-            worst = max(worst, 1.0 + summary["tension_quasi_static_error"])
+        if not inputs["quasi_static"]:
+            worst = max(worst, 1.0 + inputs["quasi_static_error"])
+        if not inputs["tension_quasi_static"]:
+            worst = max(worst, 1.0 + inputs["tension_quasi_static_error"])
         # strictly above 1 (not met) even where every other target is met exactly (an E_b-by-similarity point)
         return max(1.0 + worst, math.nextafter(1.0, math.inf)) if unmeasured else worst
+
+    def _measured(self, inputs: dict, reachable) -> bool:
+        """Whether a check ran every judged test (its tensile one included, where a tensile target is judged)."""
+        return not (self.tension_key in self._judged(reachable) and inputs["achieved"].get(self.tension_key) is None)
+
+    def rescored(self, state: FitState) -> FitState:
+        """``state`` with every check scored again on the targets judged now (``state.reachable``), ``converged``
+        from the best: after a target is found out of reach, the checks are ranked on the others."""
+        checks = []
+        for c in state.checks:
+            inputs = c.get("inputs")
+            if inputs is None:  # a check of a state from before score_inputs: kept as scored
+                checks.append(c)
+                continue
+            score = self._score(inputs, state.reachable)
+            checks.append({**c, "score": score, "within": bool(score <= 1.0),
+                           "measured": self._measured(inputs, state.reachable)})
+        return state._replace(checks=checks, converged=bool(checks) and best_check(checks)["within"])
 
     def _add_check(self, state: FitState, values: dict, summary: dict, source: str, verified: bool = True) -> FitState:
         """``state`` with one more checked point (its hard run's ``summary``; ``verified`` False: figures
         predicted by similarity from a checked run), ``converged`` from the best one."""
-        score = self.score(summary, state.reachable)
+        inputs = self.score_inputs(summary)
+        score = self._score(inputs, state.reachable)
         check = {"source": source, "values": dict(values), "score": score, "within": bool(score <= 1.0),
-                 "measured": not (self.tension_key in self._judged(state.reachable) and self.tension_key not in summary),
+                 "measured": self._measured(inputs, state.reachable), "inputs": inputs,
                  "quasi_static": bool(summary["quasi_static"]), "quasi_static_error": float(summary["quasi_static_error"]),
                  "speed_factor": state.speed_factor, "verified": verified,
                  "achieved": {k: self.achieved(summary, k) for k in METRICS}}
@@ -1033,6 +1085,11 @@ class Fitter:
                      + (f", UCS = {got[1]:.1f} MPa (target {goals[1]:g})" if joint else "")
                      + " at " + ", ".join(f"{k} {values[k]:.4g}" for k in names)
                      + f"; its two ends' loads within {t['quasi_static_error'] * 100:.1f} %")
+            if n == 0 and joint:
+                state, out_of_reach = self._tension_reach(state, values, got, goals, self.achieved(s, "young_gpa"))
+                if out_of_reach:
+                    tried = []
+                    break
             if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
                 break
             if measured:
@@ -1087,6 +1144,50 @@ class Fitter:
             values = dict(values, **{k: float(np.clip(math.exp(xi + d), *BOUNDS[k])) for k, xi, d in zip(names, x, step)})
         values = min(tried, key=lambda c: c[0])[1] if tried else start
         return state._replace(values=dict(values))
+
+    def _tension_reach(self, state: FitState, values: dict, got: np.ndarray, goals: np.ndarray, young_gpa: float):
+        """Whether the targets' UCS / T (``goals``: tensile, UCS) is within the model's reach, from the first tension
+        run (``got`` at ``values``): where it is above REACH_PROBE_RATIO x that run's, one probe with the bending term
+        off (the angle threshold at its upper bound; the strain threshold for UCS near its target,
+        PURE_STRAIN_UCS_PER_E) gives about the most UCS / T the model has.  A targets' ratio above it by more than the
+        tolerances of both, the probe's quasi-static errors and REACH_SCATTER is out of reach: the tensile target is then reported
+        unreachable with its reach at the UCS target (``state.reachable[key]`` = [UCS target / the probe's UCS / T,
+        None]: no upper end probed), the checks rescored on the other targets.  (next state, out of reach)."""
+        key, what = self.tension_key, TENSILE_NAMES[self.tension_key]
+        ratio = f"UCS / {TENSILE_SYMBOLS[key]}"
+        q_target, q_first = goals[1] / goals[0], got[1] / got[0]
+        if not (q_target > REACH_PROBE_RATIO * q_first and math.isfinite(young_gpa) and young_gpa > 0):
+            return state, False
+        probe = dict(values, angle_threshold=BOUNDS["angle_threshold"][1],
+                     strain_threshold=float(np.clip(goals[1] / (PURE_STRAIN_UCS_PER_E * young_gpa * 1e3),
+                                                    *BOUNDS["strain_threshold"])))
+        source = f"tension reach probe: UCS and {what} with the bending term off"
+        self.log(f"{ratio} is {q_first:.3g} here against the targets' {q_target:.3g}: {source} (angle_threshold "
+                 f"{probe['angle_threshold']:g} rad, its bound; strain_threshold {probe['strain_threshold']:.3g})")
+        res = self.hard_run(probe, state.speed_factor)
+        n = 1 + self._count_tension(probe)
+        state = state._replace(simulations=state.simulations + n, forward_equivalents=state.forward_equivalents + n)
+        self._results[source] = res
+        state = self._add_check(state, probe, res.summary, source)
+        s = res.summary
+        q = s["ucs_mpa"] / s[key] if s.get(key, math.nan) > 0 else math.nan
+        if not (math.isfinite(q) and q > 0):
+            self.log(f"{source}: no {ratio} ({what} {s.get(key)}, UCS {s['ucs_mpa']}); the stage goes on")
+            return state, False
+        errors = s["quasi_static_error"] + s.get("tension_quasi_static_error", 0.0)
+        margin = (1 + _tolerance(self.targets, key)) * (1 + _tolerance(self.targets, "ucs_mpa")) * (1 + errors) * REACH_SCATTER
+        self.log(f"{source}: {TENSILE_SYMBOLS[key]} = {s[key]:.2f} MPa, UCS = {s['ucs_mpa']:.1f} MPa: {ratio} = {q:.3g}, about the most "
+                 f"the model gives (platen stresses within {s['quasi_static_error'] * 100:.1f} %, the tensile test's "
+                 f"ends within {s.get('tension_quasi_static_error', 0.0) * 100:.1f} %)")
+        if not q_target > margin * q:
+            return state, False
+        lowest = goals[1] / q
+        self.log(f"the {key} target ({goals[0]:g} MPa) is unreachable: at the UCS target ({goals[1]:g} MPa) this model's "
+                 f"{TENSILE_SYMBOLS[key]} is about {lowest:.1f} MPa or more ({ratio} about {q:.3g} at most, the targets' {q_target:.3g}): a "
+                 f"bonded-particle model's tensile strength is too high against its UCS; the scaling stage's point is "
+                 f"kept and the other targets fitted")
+        state = state._replace(reachable={**state.reachable, key: [float(lowest), None]})
+        return self.rescored(state), True
 
     @staticmethod
     def _tension_jacobian(d: np.ndarray, dr: np.ndarray, joint: bool) -> np.ndarray:
@@ -1381,6 +1482,11 @@ class Fitter:
         r = (self.state.reachable if reachable is None else reachable).get("poisson")
         if r is not None and self.targets.poisson is not None and not (r[0] <= self.targets.poisson <= r[1]):
             out["poisson"] = list(r)
+        for key in TENSILE:  # the tension stage's reach probe: [lo, hi] at the UCS target, None where not probed
+            r = (self.state.reachable if reachable is None else reachable).get(key)
+            target = getattr(self.targets, key)
+            if r is not None and target is not None and not ((r[0] is None or r[0] <= target) and (r[1] is None or target <= r[1])):
+                out[key] = list(r)
         return out
 
     def _optimiser(self):
@@ -1768,7 +1874,9 @@ class Fitter:
                     noisy = seeds_for_tolerance(spread, len(s["seeds"]), achieved, entry["tolerance"])
                     if noisy is not None:
                         entry["seed_noise"] = noisy
-            if key in unreachable:
+            if key in unreachable and key in TENSILE:
+                entry.update(self._tension_reach_entry(key, best_check(state.checks)["values"], s))
+            elif key in unreachable:
                 entry["reachable_range"] = unreachable[key]
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
                                    f"{unreachable[key][1]:.3f} over diameter ratios {DIAMETER_RATIO_RANGE[0]:.3f} to "
@@ -1839,7 +1947,7 @@ class Fitter:
             "wall_seconds": wall,
             "converged": status.startswith("converged"),
             "best_check": best["source"],
-            "checks": [{k: v for k, v in c.items()} for c in state.checks],
+            "checks": [{k: v for k, v in c.items() if k != "inputs"} for c in state.checks],
             **({"curve": curve} if curve is not None else {}),
             "platen_speed_factor": best["speed_factor"],
             # every hard check is the mean over these disorder seeds ([beams] seed of each realisation)
@@ -1906,6 +2014,23 @@ class Fitter:
             pass
         return summary, params, final
 
+    def _tension_reach_entry(self, key: str, values: dict, summary: dict) -> dict:
+        """The report's fields of a tensile target found out of reach (``_tension_reach``): the figure achieved at the
+        returned point (its tensile check as recorded, where it ran there; else null), the reach and why."""
+        sym = TENSILE_SYMBOLS[key]
+        target, ucs_t = getattr(self.targets, key), self.scale_targets()[1]
+        lowest = self.state.reachable[key][0]
+        rec = self._runs.get(_run_key("tension", values))
+        achieved = rec["summary"][key] if rec is not None else summary.get(key)
+        return {"achieved": achieved, "relative_error": None if achieved is None else achieved / target - 1.0,
+                "reachable_range": [lowest, None], "reachable_ucs_over_tension_max": ucs_t / lowest,
+                "target_ucs_over_tension": ucs_t / target,
+                "status": (f"unreachable: at the UCS target ({ucs_t:g} MPa) this specimen's beam network gives a {sym} of "
+                           f"about {lowest:.1f} MPa or more (its UCS / {sym} is {ucs_t / lowest:.2f} with the bending term "
+                           f"off, about the most it gives, against the targets' {ucs_t / target:.1f}): a bonded-particle model's "
+                           f"tensile strength is too high against its UCS (docs/tension.md); the point meeting the "
+                           f"other targets is kept")}
+
     def _plot(self, out_dir, final, history, checks, status):
         fig, ax = subplots(1, 2, figsize=(12, 4.6))
         c = final.curve
@@ -1951,9 +2076,10 @@ class Fitter:
         qs = np.array([ch["quasi_static"] for ch in checks])
         run = np.array([ch.get("verified", True) for ch in checks])  # False: predicted by similarity, not run
         judged = [k for k in judged if k in METRICS]  # targets of other tests (not fitted) have no figures here
+        out_of_reach = self.unreachable()
         for j, key in enumerate(judged):
             err = np.array([(ch["achieved"][key] / getattr(t, key) - 1.0) / _tolerance(t, key) for ch in checks])
-            ax[1].plot(xs, err, "-", color=f"C{j}", label=PLOT_LABELS[key])
+            ax[1].plot(xs, err, "-", color=f"C{j}", label=PLOT_LABELS[key] + (" (unreachable)" if key in out_of_reach else ""))
             ax[1].plot(xs[qs & run], err[qs & run], "o", color=f"C{j}")
             ax[1].plot(xs[~qs & run], err[~qs & run], "o", mfc="none", color=f"C{j}")
             ax[1].plot(xs[~run], err[~run], "x", color=f"C{j}")
@@ -1970,11 +2096,12 @@ class Fitter:
         k = checks.index(best) + 1
         ax[1].axvline(k, color="k", lw=0.8, ls="--", label="returned (best)")
         def tick(source):
-            base = source.replace("scale run ", "s").replace("iteration ", "it").split(",")[0]
+            base = (source.replace("scale run ", "s").replace("iteration ", "it").replace("tension run ", "t")
+                    .replace("tension reach probe", "reach").split(",")[0].split(":")[0])
             return base + ("E" if "E_b" in source else "")
 
         ax[1].set_xticks(xs, [tick(ch["source"]) for ch in checks], fontsize=7)
-        ax[1].set_xlabel("hard check (s: scaling run, it: gradient iteration; E: at E_b x E_t/E by similarity)")
+        ax[1].set_xlabel("hard check (s: scaling run, t: tension run, it: gradient iteration; E: at E_b x E_t/E by similarity)")
         ax[1].set_ylabel("(achieved / target - 1) / tolerance")
         ax[1].set_yscale("symlog", linthresh=1.0)
         ax[1].set_yticks([-100, -10, -1, 0, 1, 10, 100], ["-100", "-10", "-1", "0", "1", "10", "100"])

@@ -24,7 +24,7 @@ from bpmjax.scenes.ucs import QuasiStaticError, metric_strain
 
 from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
-from .targets import TENSILE, LabCurve, SummaryTargets, crack_initiation_ratio_of
+from .targets import TENSILE, LabCurve, SummaryTargets, crack_initiation_ratio_of, seed_crack_initiation_ratios
 
 #: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
 #: terms of the breakage measure act) and the lateral strain at the peak (the one that sees the Weibull modulus,
@@ -87,7 +87,10 @@ def synthetic_curve(fitter: Fitter, result) -> LabCurve:
     eps = np.asarray(metric_strain(fitter.base_config, result.curve), np.float64)
     sig = np.asarray(result.curve["axial_stress_MPa"], np.float64)
     rising = rising_points(eps)
+    sd = result.curve.get("axial_stress_sd_MPa")
+    n = len(result.summary.get("seeds", ())) or 1
     return LabCurve(axial_strain=eps[rising][1:], axial_stress_mpa=sig[rising][1:],
+                    stress_sd_mpa=None if sd is None else np.asarray(sd, np.float64)[rising][1:] / math.sqrt(n),
                     source="synthetic: the model's mean curve at known parameters")
 
 
@@ -150,7 +153,27 @@ def _synthetic(fitter: Fitter, truth: dict, seeds, keys, tolerance):
         raise ValueError(f"the truth's ensemble gives no {', '.join(bad)} (a member that never fell to 70 % of its "
                          f"peak has no post-peak modulus): choose other parameters or a longer strain limit")
     tol = {k: (tolerance or {}).get(k, 0.03) for k in keys}
-    return SummaryTargets(**values, tolerance=tol, source="synthetic: the model's seed mean at known parameters"), res
+    return SummaryTargets(**values, tolerance=tol, spread=target_noise(fitter, s, keys),
+                          source="synthetic: the model's seed mean at known parameters"), res
+
+
+def target_noise(fitter: Fitter, summary: dict, keys) -> dict:
+    """{key: the standard error of the truth's seed mean of that figure} (seed sd / sqrt(seeds)): a synthetic target's
+    own noise, given as its ``spread`` (the lab scatter of a lab target), so that the fit's Laplace covariance adds it
+    to the fit's seed noise (``Fitter.noise``): the fitted parameters' error against the truth carries both means'
+    noise.  Without it, the default specimen's recovery with direct tension (session 18, 8 fit seeds, 16 truth seeds)
+    put the truth 2.9 and 2.0 sd from the fitted thresholds."""
+    n = len(summary["seeds"])
+    out = {}
+    for k in keys:
+        if k == "crack_initiation_ratio":
+            per = seed_crack_initiation_ratios(summary)
+            sd = None if per is None or len(per) < 2 else float(np.std(per, ddof=1))
+        else:
+            sd = summary.get("seed_spread", {}).get(fitter.young_key if k == "young_gpa" else k)
+        if sd is not None and math.isfinite(sd) and n > 1:
+            out[k] = float(sd) / math.sqrt(n)
+    return out
 
 
 def recover(specimen, config, truth: dict, start_factors: dict, *, seeds: int = 8, truth_seeds=range(100, 116),

@@ -642,15 +642,19 @@ class Rock:
     young_kind: str = "tangent"
     notes: tuple[str, ...] = ()
     bts_mpa: float | None = None  # Brazilian tensile strength, MPa (None: not in the table)
-    bts_source: str | None = None  # where bts_mpa comes from (None: ``source``)
+    bts_source: str | None = None  # where bts_mpa (and direct_tension_mpa) come from (None: ``source``)
+    direct_tension_mpa: float | None = None  # direct tensile strength, MPa (None: not in the table)
 
     def line(self) -> str:
         """One line of ``bpmjax-calibrate rocks``: name, UCS, E, Poisson's ratio, BTS where known, sources."""
         nu = "n/a" if self.poisson is None else f"{self.poisson:g}"
         text = f"{self.name:<24} UCS {self.ucs_mpa:g} MPa, E {self.young_gpa:g} GPa, Poisson {nu}"
+        if self.direct_tension_mpa is not None:
+            text += f", direct tension {self.direct_tension_mpa:g} MPa"
         if self.bts_mpa is None:
-            return f"{text}  ({self.source})"
-        return f"{text}, BTS {self.bts_mpa:g} MPa  ({self.source}; BTS: {self.bts_source or self.source})"
+            return f"{text}  ({self.source})" if self.direct_tension_mpa is None else \
+                f"{text}  ({self.source}; tension: {self.bts_source or self.source})"
+        return f"{text}, BTS {self.bts_mpa:g} MPa  ({self.source}; tension: {self.bts_source or self.source})"
 
 
 _ROCK_KEYS = ("title", "specimens", "specimen", "strain_rate", "source", "young_kind", "notes", "targets",
@@ -680,6 +684,7 @@ def _load_rocks() -> Mapping[str, Rock]:
             poisson_spread=sp.get("poisson"), specimens=r.get("specimens"), specimen=r["specimen"],
             strain_rate=r["strain_rate"], source=r["source"], young_kind=r.get("young_kind", "tangent"),
             notes=tuple(r.get("notes", ())), bts_mpa=kw.get("bts_mpa"), bts_source=r.get("bts_source"),
+            direct_tension_mpa=kw.get("direct_tension_mpa"),
         )
     return types.MappingProxyType(rocks)
 
@@ -693,9 +698,11 @@ def list_rocks() -> list[str]:
 
 
 def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: float = DEFAULT_WEIGHT,
-                 bts: bool = False) -> SummaryTargets:
+                 bts: bool = False, direct_tension: bool = False) -> SummaryTargets:
     """Summary targets (E, nu, UCS) of a shipped rock; with ``bts`` its Brazilian tensile strength too
-    (where the table has one: a target of the Brazilian test, ``bpmjax brazilian``, not of the UCS fit).
+    (where the table has one: a target of the Brazilian test, ``bpmjax brazilian``), with ``direct_tension`` its
+    direct tensile strength (where the table has one; the CLI's ``--rock`` fit takes it).  A fit takes one tensile
+    target: both set is the TargetError of ``SummaryTargets``.
 
     tolerance: one relative tolerance for every metric, or "spread" for each metric's published
     relative scatter (DEFAULT_TOLERANCE where none is published).
@@ -709,6 +716,8 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
     values = {"ucs_mpa": r.ucs_mpa, "young_gpa": r.young_gpa, "poisson": r.poisson}
     if bts and r.bts_mpa is not None:
         values["bts_mpa"] = r.bts_mpa
+    if direct_tension and r.direct_tension_mpa is not None:
+        values["direct_tension_mpa"] = r.direct_tension_mpa
     if tolerance == "spread":
         tol = {m: spread[m] / v if m in spread else DEFAULT_TOLERANCE for m, v in values.items()}
     elif isinstance(tolerance, str):
@@ -716,8 +725,8 @@ def rock_targets(name: str, tolerance: float | str = DEFAULT_TOLERANCE, weight: 
     else:
         tol = dict.fromkeys(values, tolerance)
     source = f"{r.title}: {r.source}"
-    if "bts_mpa" in values and r.bts_source:
-        source += f"; BTS: {r.bts_source}"
+    if any(k in values for k in TENSILE) and r.bts_source:
+        source += f"; tensile strength: {r.bts_source}"
     return SummaryTargets(**values, weight=dict.fromkeys(values, weight), tolerance=tol, spread=spread,
                           source=source, young_kind=r.young_kind, warnings=r.notes)
 

@@ -273,3 +273,8 @@ def test_rock_table_has_lac_du_bonnet_bts():
     assert rock_targets("lac_du_bonnet").bts_mpa is None  # the UCS fit's targets stay E, nu, UCS
     t = rock_targets("lac_du_bonnet", bts=True)
     assert t.bts_mpa == 8.8 and "10.1007/s00603-019-01946-x" in t.source
+    # its direct tensile strength, from the same source: the tensile target of a fit of the rock (--rock)
+    assert r.direct_tension_mpa == 6.9 and "direct tension 6.9 MPa" in r.line()
+    d = rock_targets("lac_du_bonnet", direct_tension=True)
+    assert d.direct_tension_mpa == 6.9 and d.bts_mpa is None and "10.1007/s00603-019-01946-x" in d.source
+    assert rock_targets("seeberger_sandstone", direct_tension=True).direct_tension_mpa is None

@@ -1113,6 +1113,10 @@ def test_a_recovery_takes_the_truth_bts_from_the_brazilian_check_of_its_seeds(me
     assert targets.ucs_mpa == 150.0
     assert summary["seed_spread"]["bts_mpa"] == pytest.approx(np.std([110, 111, 112, 113], ddof=1))
     assert summary["seed_spread"]["ucs_mpa"] == 5.0
+    # each synthetic target carries its own noise, the standard error of the truth's 4-seed mean, as its spread (the
+    # Laplace covariance adds it to the fit's seed noise, as it adds a lab target's scatter)
+    assert targets.spread == pytest.approx({"young_gpa": 1.0 / 2.0, "ucs_mpa": 5.0 / 2.0,
+                                            "bts_mpa": np.std([110, 111, 112, 113], ddof=1) / 2.0}, rel=1e-12)
     for verdict, match in (({"peak_reached": False, "status": "no peak (seeds [101])"}, "has no strength: no peak"),
                            ({"quasi_static": False, "quasi_static_error": 0.12}, "not quasi-static: .* 12.0 %")):
         probe.tension_check = Disc(**verdict)
@@ -1232,6 +1236,90 @@ def test_a_direct_tension_target_sets_the_strain_threshold_the_crushing_disc_doe
     assert m["d_log_direct_tension_d_log_strain_threshold"] == pytest.approx(0.9, abs=0.05)
     # the uncertainty stage has the target's row (calibrate.sensitivity): with it, both thresholds are determined
     assert params["strain_threshold"]["identifiable"] and params["angle_threshold"]["identifiable"]
+
+
+class _BoundedRatio(_StandIn):
+    """Both tests in closed form, each the weaker of a strain and a bending term and both of degree 1 in the thresholds
+    (threshold scaling), x = eps_th / s0 and y = theta_th / t0: T = 60 MPa (E_b / e0) / (1/x + 1/y), UCS = a (E_b / e0)
+    / (1/x + b/y).  So UCS / T = (a / 60) (1/x + 1/y) / (1/x + b/y) depends on the thresholds' ratio alone and rises
+    to a / 60 where the bending term no longer breaks (y >> x): the bound of a bonded-particle model's UCS / T."""
+    a, b = 210.0, 3.0
+
+    def __init__(self, fitter, values, speed_factor, e0, t0):
+        super().__init__(fitter, values, speed_factor, e0, t0)
+        x, y = values["strain_threshold"] / fitter.e_th0, values["angle_threshold"] / t0
+        ucs = self.a * values["youngs_modulus"] / e0 / (1.0 / x + self.b / y)
+        self.summary.update(ucs_mpa=ucs, crack_initiation_mpa=0.4 * ucs)
+
+
+class _BoundedTension:
+    """The direct tension check of ``_BoundedRatio``, quasi-static."""
+
+    def __init__(self, e0, s0, t0):
+        self.e0, self.s0, self.t0, self.calls = e0, s0, t0, 0
+
+    def strength(self, values):
+        x, y = values["strain_threshold"] / self.s0, values["angle_threshold"] / self.t0
+        return 60.0 * values["youngs_modulus"] / self.e0 / (1.0 / x + 1.0 / y)
+
+    def run(self, values, seeds, speed_factor=1.0):
+        self.calls += 1
+        return {"direct_tension_mpa": self.strength(values), "quasi_static": True, "quasi_static_error": 0.01,
+                "seeds": list(seeds)}
+
+
+def _bounded_ratio_fit(specimen, tmp_path, tension_mpa, a, b):
+    """A fit of E 40 GPa, UCS 100 MPa and a direct tension target on ``_BoundedRatio`` stand-ins (UCS / T at most
+    a / 60): (fitter, summary, params)."""
+    stand_in = type("_Ratio", (_BoundedRatio,), {"a": a, "b": b})
+    targets = SummaryTargets(young_gpa=40.0, ucs_mpa=100.0, direct_tension_mpa=tension_mpa)
+    f = _stand_in_fitter(specimen, targets, runs=4, stand_in=stand_in)
+    f.e_th0 = f.values["strain_threshold"]
+    f._tension = _BoundedTension(f.values["youngs_modulus"], f.values["strain_threshold"], f.values["angle_threshold"])
+    summary, params, _ = f.run(str(tmp_path), progress=False)
+    return f, summary, params
+
+
+def test_a_tensile_target_beyond_the_models_ucs_over_t_is_reported_out_of_reach(specimen, tmp_path):
+    """A rock's UCS / T (29 for Lac du Bonnet's 200 and 6.9 MPa) against a model whose UCS / T is at most 3.5: the
+    first tension run's ratio is below the targets' by more than REACH_PROBE_RATIO, one probe with the angle threshold
+    at its bound measures the most the model gives, and the target is reported unreachable with T's least value at the
+    UCS target, from that probe's figures.  The tension stage ends there: the scaling stage's point, meeting E and UCS,
+    is returned and the fit has converged on the targets within reach (exit 0)."""
+    from calibrate.fit import BOUNDS, PURE_STRAIN_UCS_PER_E
+
+    f, summary, params = _bounded_ratio_fit(specimen, tmp_path, tension_mpa=100.0 / 29.0, a=210.0, b=3.0)
+    assert summary["converged"] and "direct_tension_mpa unreachable" in summary["status"], summary["status"]
+    for key in ("young_gpa", "ucs_mpa"):
+        assert summary["metrics"][key]["status"] == "within tolerance"
+    probe = [c for c in f.state.checks if c["source"].startswith("tension reach probe")]
+    assert len(probe) == 1 and f._tension.calls == 2  # the first tension run and the probe, nothing after
+    v = probe[0]["values"]
+    assert v["angle_threshold"] == BOUNDS["angle_threshold"][1]
+    young = [c for c in f.state.checks if c["source"].startswith("tension run 1")][0]["achieved"]["young_gpa"]
+    assert v["strain_threshold"] == pytest.approx(100.0 / (PURE_STRAIN_UCS_PER_E * young * 1e3), rel=1e-12)
+    # the probe's UCS / T from the closed forms at its point, and the reach it gives at the UCS target
+    x, y = v["strain_threshold"] / f.e_th0, v["angle_threshold"] / f._tension.t0
+    q = 210.0 / 60.0 * (1.0 / x + 1.0 / y) / (1.0 / x + 3.0 / y)
+    m = summary["metrics"]["direct_tension_mpa"]
+    assert m["status"].startswith("unreachable") and m["reachable_range"][1] is None
+    assert m["reachable_range"][0] == pytest.approx(100.0 / q, rel=1e-9)
+    assert m["reachable_ucs_over_tension_max"] == pytest.approx(q, rel=1e-9) and q < 3.5
+    # achieved: T at the returned point (its tensile check, as recorded)
+    best = params["strain_threshold"]["value"], params["angle_threshold"]["value"]
+    expect = f._tension.strength(dict(f.state.values, strain_threshold=best[0], angle_threshold=best[1],
+                                      youngs_modulus=params["youngs_modulus"]["value"]))
+    assert m["achieved"] == pytest.approx(expect, rel=1e-9)
+
+
+def test_a_tensile_target_within_the_probes_reach_is_fitted_on(specimen, tmp_path):
+    """The same fit on a model that reaches UCS / T = 10: the targets' 6 is more than REACH_PROBE_RATIO x the first
+    run's (about 1.9), so the probe runs, finds it within reach, and the tension stage goes on to meet T and UCS."""
+    f, summary, _ = _bounded_ratio_fit(specimen, tmp_path, tension_mpa=100.0 / 6.0, a=600.0, b=30.0)
+    assert any(c["source"].startswith("tension reach probe") for c in f.state.checks)
+    assert "direct_tension_mpa" not in f.unreachable()
+    assert summary["converged"], summary["status"]
+    assert summary["metrics"]["direct_tension_mpa"]["status"] == "within tolerance"
 
 
 def test_a_fit_takes_one_tensile_target():

@@ -568,6 +568,32 @@ def test_the_targets_option_reads_a_string_or_a_file(tmp_path):
     assert "crack_initiation_ratio=0.45" in text.replace(" ", "")
 
 
+def test_the_main_job_fits_the_rocks_direct_tension(monkeypatch, tmp_path):
+    """bpmjax-calibrate fit without --targets or --curve (the main job) fits Lac du Bonnet's E, nu, UCS and its direct
+    tensile strength (6.9 MPa, from the rock table); a rock without one keeps E, nu, UCS.  The fit itself is stood in
+    for (it is the tension stage's, tested in test_calibrate)."""
+    import calibrate.fit
+    from calibrate.cli import main
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def stand_in(targets, **kw):
+        seen.append(targets)
+        raise Stop
+
+    monkeypatch.setattr(calibrate.fit, "Fitter", stand_in)
+    for args in ([], ["--rock", "seeberger_sandstone"]):
+        try:
+            main(["fit", "--out", str(tmp_path / f"o{len(seen)}"), *args])
+        except Stop:
+            pass
+    assert [t.direct_tension_mpa for t in seen] == [6.9, None]
+    assert (seen[0].young_gpa, seen[0].poisson, seen[0].ucs_mpa, seen[0].bts_mpa) == (69.0, 0.26, 200.0, None)
+
+
 def test_joint_curves_give_the_means_their_scatter_and_the_mean_curve():
     """Two specimens: the synthetic curve (E 50 GPa, UCS 200 MPa, nu 0.22) and the same at 1.2x the stress with
     nu 0.26: targets are the means (55 GPa, 220 MPa, 0.24, peak strain 0.004), spread their sd over the two (ddof 1:
