@@ -344,6 +344,13 @@ def predicted_band(curve: dict, perturbed: dict, names, covariance: np.ndarray, 
     return {"strain": strain, "stress": stress[:n], "sd": np.sqrt(np.maximum(var, 0.0))}
 
 
+def _curve_logs(summary: dict) -> np.ndarray:
+    """The logs of a check's mean stress at the lab grid's strains (``curve_stress_mpa``); NaN where a point is not
+    positive or the check has none (its row left out)."""
+    v = np.asarray(summary.get("curve_stress_mpa", np.full(len(CURVE_FRACTIONS), np.nan)), np.float64)
+    return np.log(np.where(v > 0, v, np.nan))
+
+
 def best_check(checks: list) -> dict | None:
     """The checked point with the lowest score (the earliest of equals), or None; a check that ran every judged
     test (``measured``) before any that did not, whatever their scores (``Fitter.score`` counts a test not run as
@@ -1784,13 +1791,26 @@ class Fitter:
         S = sens.sensitivity(final.summary, perturbed, names, self.young_key, lower=lower)
         keys = [k for k in self._judged(state.reachable) if k in sens.ROW]
         rows = [sens.ROW[k] for k in keys]
-        noise, rows_all, curve_rows = self.noise(final.summary, keys), S, None
+        # each row's noise: the seeds' (and the targets' own), plus what its linear model misses over the step
+        # (sens.linearization_variance: a figure the seeds do not move and a threshold moves one way only)
+        logs = {n: sens.feature_logs(perturbed[n], self.young_key) for n in perturbed}
+        missed = sens.linearization_variance(sens.feature_logs(final.summary, self.young_key), logs,
+                                             {n: sens.feature_logs(lower[n], self.young_key) for n in lower})[rows]
+        noise, rows_all, curve_rows = self.noise(final.summary, keys) + np.diag(missed), S, None
         if self.curve_judged:  # the lab curve's points: their rows below the features', their seed covariance apart
             curve_rows = self.curve_sensitivity(final.summary, perturbed, lower, names)
             rows_all = np.vstack([S, curve_rows])
             rows = rows + list(range(len(S), len(rows_all)))
-            noise = block_diag(noise, self.curve_noise(final.summary))
-        lap = sens.laplace(rows_all, rows, names, noise)
+            curve_missed = sens.linearization_variance(_curve_logs(final.summary),
+                                                       {n: _curve_logs(perturbed[n]) for n in perturbed},
+                                                       {n: _curve_logs(lower[n]) for n in lower})
+            missed = np.concatenate([missed, curve_missed])
+            noise = block_diag(noise, self.curve_noise(final.summary) + np.diag(curve_missed))
+        try:
+            lap = sens.laplace(rows_all, rows, names, noise)
+        except (ValueError, np.linalg.LinAlgError) as e:  # the fit's answer is not lost to its uncertainty stage
+            self.log(f"uncertainty stage: no Laplace covariance ({e}); the fit's answer is reported without its sigma")
+            return state, None
         judged = keys + (["curve"] if curve_rows is not None else [])
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
@@ -1803,6 +1823,7 @@ class Fitter:
                   "scheme": "central differences (+-log_step, the same seeds); E_b by similarity",
                   "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
                   "targets": judged, "seeds": list(final.summary.get("seeds", [])), **lap,
+                  "linearization_sd_log": [float(math.sqrt(v)) for v in missed],
                   **({} if curve_rows is None else {"curve_rows": {
                       "strain_fractions_of_lab_peak": list(CURVE_FRACTIONS), "matrix": curve_rows.tolist(),
                       "what": "d log(mean stress at the strain) / d log(parameter), rows below the features' in the "
@@ -1819,10 +1840,7 @@ class Fitter:
         """(points, parameters): d log(mean stress at each lab grid strain) / d log(parameter) at a check, central
         differences of the checks at e^+-STEP (``perturbed``, ``lower``: their summaries), E_b's column 1
         (similarity)."""
-        def log_points(s):
-            v = np.asarray(s.get("curve_stress_mpa", np.full(len(CURVE_FRACTIONS), np.nan)), np.float64)
-            return np.log(np.where(v > 0, v, np.nan))  # a point not positive: NaN (its row left out)
-
+        log_points = _curve_logs
         cols = []
         for n in names:
             if n == "youngs_modulus":
@@ -1875,7 +1893,7 @@ class Fitter:
                     if noisy is not None:
                         entry["seed_noise"] = noisy
             if key in unreachable and key in TENSILE:
-                entry.update(self._tension_reach_entry(key, best_check(state.checks)["values"], s))
+                entry.update(self._tension_reach_entry(key, unreachable[key], best_check(state.checks)["values"], s))
             elif key in unreachable:
                 entry["reachable_range"] = unreachable[key]
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
@@ -2014,12 +2032,13 @@ class Fitter:
             pass
         return summary, params, final
 
-    def _tension_reach_entry(self, key: str, values: dict, summary: dict) -> dict:
-        """The report's fields of a tensile target found out of reach (``_tension_reach``): the figure achieved at the
-        returned point (its tensile check as recorded, where it ran there; else null), the reach and why."""
+    def _tension_reach_entry(self, key: str, reach: list, values: dict, summary: dict) -> dict:
+        """The report's fields of a tensile target found out of reach (``_tension_reach``; ``reach`` its
+        [lowest, None] at the UCS target): the figure achieved at the returned point ``values`` (its tensile check as
+        recorded, where it ran there; else the final ``summary``'s, null without one), the reach and why."""
         sym = TENSILE_SYMBOLS[key]
         target, ucs_t = getattr(self.targets, key), self.scale_targets()[1]
-        lowest = self.state.reachable[key][0]
+        lowest = reach[0]
         rec = self._runs.get(_run_key("tension", values))
         achieved = rec["summary"][key] if rec is not None else summary.get(key)
         return {"achieved": achieved, "relative_error": None if achieved is None else achieved / target - 1.0,

@@ -36,6 +36,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 from bpmjax.scenes.ucs import candidate_params
 
@@ -109,6 +110,29 @@ def sensitivity(base: dict, perturbed: dict, names, young_key: str = "young_gpa"
     return np.stack(cols, axis=1)
 
 
+def linearization_variance(base_log: np.ndarray, plus_log: dict, minus_log: dict) -> np.ndarray:
+    """(rows,) the variance a row's linear model misses over the difference step, to be added to its noise: the sum
+    over the parameters differenced both ways (``plus_log[name]``, ``minus_log[name]``: the rows' logs at e^+-step;
+    ``base_log`` at the point) of c^2, c = (f(+h) + f(-h)) / 2 - f(0), by which the central-difference line through
+    f(0) misses the response at +-h.  A NaN is 0.  Why: a figure the seeds hardly move (an elastic curve point, its
+    seed variance ~1e-30 in log) and that a threshold moves one way only (beams break at e^-0.1 and not at e^+0.1:
+    found on the default specimen's recovery, d log / d log eps_th 0.006 there) would otherwise pin that threshold
+    to 1e-14 in the Laplace covariance (16 seeds: eps_th +- 0.0 % with the truth 9.4 % off).  Counting the linear
+    model's own error at the step (10 % of a parameter, the issue's recovery tolerance) is conservative where the
+    response is smoothly curved."""
+    out = np.zeros(np.shape(base_log))
+    for name, plus in plus_log.items():
+        if name in minus_log:
+            c = 0.5 * (np.asarray(plus) + np.asarray(minus_log[name])) - np.asarray(base_log)
+            out += np.where(np.isfinite(c), c, 0.0) ** 2
+    return out
+
+
+def feature_logs(summary: dict, young_key: str = "young_gpa") -> np.ndarray:
+    """(F,) the logs of a check's features (``FEATURES``; NaN where not defined)."""
+    return _log(_values(summary, young_key, False))
+
+
 def seed_covariance(summary: dict, young_key: str = "young_gpa") -> np.ndarray | None:
     """(F, F) covariance of the seed-mean log features: the seeds' covariance / K (None with one seed)."""
     per = _values(summary, young_key, True)
@@ -126,16 +150,24 @@ def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR)
     ok = np.all(np.isfinite(J), axis=1)
     J, noise = J[ok], noise[np.ix_(ok, ok)]
     P = len(names)
-    fisher = J.T @ np.linalg.solve(noise, J) if len(J) else np.zeros((P, P))
+    if not np.all(np.isfinite(noise)):
+        bad = [r for r, good in zip(np.asarray(rows)[ok], np.all(np.isfinite(noise), axis=1)) if not good]
+        raise ValueError(f"the misfit covariance has non-finite entries in rows {bad} (of S's)")
+    # whitened: noise = L L^T, white = L^-1 J, so J^T noise^-1 J = white^T white is positive semi-definite as computed
+    # (J^T solve(noise, J) is not, to rounding, where the noise spans many decades: elastic curve points that the seeds
+    # hardly move sit ~1e-12 beside a UCS's 1e-3)
+    white = solve_triangular(np.linalg.cholesky(0.5 * (noise + noise.T)), J, lower=True) if len(J) else J
+    fisher = white.T @ white if len(J) else np.zeros((P, P))
     cov = np.linalg.inv(fisher + np.eye(P) / prior**2)
-    sd = np.sqrt(np.diag(cov))
+    cov = 0.5 * (cov + cov.T)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     lam, vec = np.linalg.eigh(cov)
+    lam = np.maximum(lam, 0.0)  # the inverse of a positive definite matrix: a negative eigenvalue is rounding
     unidentified = []
     for k in range(P):
         if math.sqrt(lam[k]) > IDENTIFIED * prior:
             v = vec[:, k] * np.sign(vec[np.argmax(np.abs(vec[:, k])), k])
             unidentified.append({"direction": {n: float(w) for n, w in zip(names, v)}, "sigma_log": float(math.sqrt(lam[k]))})
-    white = np.linalg.cholesky(np.linalg.inv(noise)).T @ J if len(J) else J
     sv = np.linalg.svd(white, compute_uv=False) if len(J) else np.zeros(0)
     sv = np.concatenate([sv, np.zeros(P - len(sv))])  # fewer targets than parameters: zero singular values
     return {"covariance": cov.tolist(), "sigma_log": {n: float(s) for n, s in zip(names, sd)},

@@ -1017,32 +1017,34 @@ def test_gauss_newton_meets_what_the_scalings_leave_on_the_hard_model(medium, tm
     assert summary["best_check"].startswith("Gauss-Newton")
 
 
-@pytest.mark.slow  # 337 s on 2 cores (40 eight-seed checks, 27 of them runs); benchmarks/bench_recovery.py is its benchmark
+@pytest.mark.slow  # 570 s on 2 cores (52 forward runs; session 18's bench_recovery run); bench_recovery.py is its benchmark
 def test_recovery_of_the_strength_parameters_from_the_platen_curve(medium, tmp_path):
     """Issue #14 item 4 on a small specimen (242 spheres, float32, 0.1 m/s: the truth quasi-static): the targets are a
     16-seed mean that the fit's 8 seeds are not part of (seeds 100-115), on the platen travel, with the figures a
     test with lateral gauges and acoustic emission gives beside its curve (E, UCS, peak strain, sigma_ci/UCS, the
-    lateral strain at the peak) and the curve's rising branch, at the issue's 3 % (the lateral strain 6 %).  From the
-    issue's start (theta_th/eps_th off by 2, m x 1.5, E_b x 1.3) the fit converges, every parameter and the threshold
-    ratio within the issue's 10 %, E, UCS and peak strain within its 3 %, in at most its 60 forward runs (a K-seed
-    check counting as one).  Measured (bench_recovery, session 15): without sigma_ci/UCS and the lateral strain (the
-    curve alone beside E, UCS and peak strain; the same truth, seeds and tolerances) m came out +185 % and the ratio
-    -58 %: the crack initiation ratio is the figure that sees the Weibull modulus.  Against the other held-out seeds
-    200-215 the same fit missed narrowly (UCS +3.2 %, the curve 3.09 %) with m -9.1 % and the ratio -33 %: this
-    asserts the capability on one truth, not that every truth is recovered."""
+    lateral strain at the peak), the direct tensile strength (the tensile test whose strength sees the strain
+    threshold: BTS does not at this particle size, docs/tension.md) and the curve's rising branch, at the issue's 3 %
+    (the lateral strain 6 %).  From the issue's start (theta_th/eps_th off by 2, m x 1.5, E_b x 1.3) the fit
+    converges, every parameter and the threshold ratio within the issue's 10 %, E, UCS, T and peak strain within its
+    3 %, in at most its 60 forward runs (a K-seed check counting as one).  Measured (bench_recovery --specimen small,
+    session 18, the same set-up): E_b +0.3 %, eps_th -0.4 %, theta_th +4.3 %, m -7.6 %, T -0.95 %, 52 forward runs.
+    Without the direct tension target (session 15) the same fit also converged on this truth, but against the other
+    held-out seeds 200-215 it missed narrowly (UCS +3.2 %, the curve 3.09 %) with m -9.1 % and the ratio -33 %; and
+    without sigma_ci/UCS and the lateral strain m came out +185 %: the crack initiation ratio is the figure that sees
+    the Weibull modulus.  This asserts the capability on one truth, not that every truth is recovered."""
     from calibrate.recovery import FITTED, config_values, recover
 
     config = replace_config(FIT, {"platens": {"speed": 0.1}, "loading": {"strain_measure": "platen"}})
     truth = config_values(medium, config, strain_threshold=0.3)
     tolerance = {"young_gpa": 0.03, "ucs_mpa": 0.03, "peak_strain": 0.03, "crack_initiation_ratio": 0.03,
-                 "peak_lateral_strain": 0.06}
+                 "peak_lateral_strain": 0.06, "direct_tension_mpa": 0.03}
     out = recover(medium, config, truth, START_FACTORS, seeds=8, truth_seeds=range(100, 116), tolerance=tolerance,
                   out_dir=str(tmp_path), log=lambda *a: None, curve=True, curve_tolerance=0.03, keys=tuple(tolerance))
     assert out["converged"], out["status"]
     for k in FITTED:
         assert abs(out["parameter_error"][k]) <= 0.10, (k, out["parameter_error"])
     assert abs(out["threshold_ratio_error"]) <= 0.10, out["threshold_ratio_error"]
-    for k in ("young_gpa", "ucs_mpa", "peak_strain"):
+    for k in ("young_gpa", "ucs_mpa", "peak_strain", "direct_tension_mpa"):
         assert abs(out["metrics"][k]["relative_error"]) <= 0.03, (k, out["metrics"][k])
     assert out["curve"]["rms_misfit_fraction"] <= 0.03
     assert out["forward_equivalents"] <= 60

@@ -37,6 +37,37 @@ def test_a_ratio_no_target_sees_is_not_identifiable():
     assert math.isinf(lap["condition"])  # two targets, three parameters
 
 
+def test_a_figure_the_seeds_do_not_move_and_a_threshold_moves_one_way_does_not_pin_it():
+    """An elastic curve point: its seed variance 1e-30 (in log), the strain threshold moving it only at e^-0.1 (beams
+    break there and not at e^+0.1: f(+h) = f(0), f(-h) = f(0) - 0.00124), so its central difference is 0.0062 per unit
+    log.  With the seeds' noise alone that row pins the threshold (sd ~1e-13); with what the linear model misses over
+    the step, c = (f(+h) + f(-h)) / 2 - f(0) = -0.00062, added to its variance, the row gives sd |c| / 0.0062 = 0.1
+    (with the prior, (1/0.1^2 + 1/prior^2)^-1/2).  A response linear over the step adds nothing."""
+    base, plus, minus = np.array([0.0]), {"strain_threshold": np.array([0.0])}, {"strain_threshold": np.array([-0.00124])}
+    missed = sens.linearization_variance(base, plus, minus)
+    np.testing.assert_allclose(missed, [0.00062**2], rtol=1e-12)
+    S = np.array([[(plus["strain_threshold"][0] - minus["strain_threshold"][0]) / (2 * sens.STEP)]])
+    pinned = sens.laplace(S, [0], ["strain_threshold"], np.array([[1e-30]]))
+    assert pinned["sigma_log"]["strain_threshold"] < 1e-12
+    lap = sens.laplace(S, [0], ["strain_threshold"], np.array([[1e-30]]) + np.diag(missed))
+    expect = 1.0 / math.sqrt(1.0 / 0.1**2 + 1.0 / sens.PRIOR**2)
+    assert lap["sigma_log"]["strain_threshold"] == pytest.approx(expect, rel=1e-9)
+    # linear in log over the step (a power law): nothing missed; a NaN row counts 0
+    linear = sens.linearization_variance(np.array([1.0, np.nan]), {"a": np.array([1.3, 1.0])}, {"a": np.array([0.7, 1.0])})
+    np.testing.assert_allclose(linear, [0.0, 0.0], atol=1e-15)
+
+
+def test_the_laplace_covariance_stays_positive_where_the_noise_spans_many_decades():
+    """Rows whose noise is ~1e-30 beside ones of ~1e-3 (elastic curve points beside UCS): the Fisher matrix from the
+    whitened rows is positive semi-definite as computed, so every sd is a real number and the eigenvalues are >= 0."""
+    rng = np.random.default_rng(0)
+    S = np.column_stack([np.ones(9), rng.normal(size=9) * 1e-3, rng.normal(size=9), rng.normal(size=9) * 0.1])
+    noise = np.diag(np.r_[np.full(3, 1e-30), np.full(6, 1e-3)])
+    lap = sens.laplace(S, range(9), NAMES + ["weibull_modulus"], noise)
+    assert all(math.isfinite(v) and v >= 0 for v in lap["sigma_log"].values())
+    assert np.all(np.linalg.eigvalsh(np.asarray(lap["covariance"])) >= -1e-300)
+
+
 def test_the_beam_modulus_column_is_similarity():
     base = {"young_gpa": 50.0, "poisson": 0.2, "ucs_mpa": 150.0, "peak_strain": 0.004, "crack_initiation_mpa": 60.0}
     up = dict(base, ucs_mpa=150.0 * math.exp(0.1 * 0.9), peak_strain=0.004 * math.exp(0.1 * 0.8))
