@@ -1806,20 +1806,12 @@ class Fitter:
                                                        {n: _curve_logs(lower[n]) for n in lower})
             missed = np.concatenate([missed, curve_missed])
             noise = block_diag(noise, self.curve_noise(final.summary) + np.diag(curve_missed))
-        # the log misfits left at the answer: where they exceed the noise, the covariance is scaled up (sens.laplace)
-        left = [self.achieved(final.summary, k) / getattr(self.targets, k) for k in keys]
-        left = [math.log(v) if v > 0 else math.nan for v in left]
-        if curve_rows is not None:
-            left += list(_curve_logs(final.summary) - np.log(self._lab[1]))
         try:
-            lap = sens.laplace(rows_all, rows, names, noise, residuals=left)
+            lap = sens.laplace(rows_all, rows, names, noise)
         except (ValueError, np.linalg.LinAlgError) as e:  # the fit's answer is not lost to its uncertainty stage
             self.log(f"uncertainty stage: no Laplace covariance ({e}); the fit's answer is reported without its sigma")
             return state, None
         judged = keys + (["curve"] if curve_rows is not None else [])
-        if lap["scale"] > 1.0:
-            self.log(f"uncertainty: the misfit left at the answer, chi^2 {lap['chi2']:.3g} over {lap['dof']} degrees of "
-                     f"freedom, is more than the noise explains: the noise is scaled by {lap['scale']:.3g}")
         for n in names:
             self.log(f"{n}: " + (f"+- {lap['sigma_log'][n] * 100:.1f} % (1 sd)" if lap["identifiable"][n] else
                                  f"not identifiable by the targets {', '.join(judged)} (sd of its log {lap['sigma_log'][n]:.2f})"))

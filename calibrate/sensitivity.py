@@ -141,17 +141,13 @@ def seed_covariance(summary: dict, young_key: str = "young_gpa") -> np.ndarray |
     return np.cov(_log(per), rowvar=False, ddof=1) / per.shape[0]
 
 
-def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR, residuals=None) -> dict:
+def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR) -> dict:
     """The covariance of the log parameters from the targeted ``rows`` of ``S`` and their misfit covariance ``noise``
     (len(rows) square): {"covariance", "sigma_log" {name: sd}, "identifiable" {name: bool}, "unidentified"
-    [{"direction" {name: weight}, "sigma_log"}], "condition", "chi2", "dof", "scale"}.  ``residuals`` (len(rows), the
-    log misfits at the point; optional): where their chi^2 in that noise exceeds its degrees of freedom (rows less
-    parameters), the covariance is multiplied by chi^2 / dof (the Birge ratio, as scipy's curve_fit does without
-    absolute_sigma): the misfit left at the answer is then more than the noise explains, and the sigma say so."""
+    [{"direction" {name: weight}, "sigma_log"}], "condition"}."""
     rows = list(rows)
     J = S[rows][:, :]
     ok = np.all(np.isfinite(J), axis=1)
-    r = None if residuals is None else np.asarray(residuals, float)[ok]
     J, noise = J[ok], noise[np.ix_(ok, ok)]
     P = len(names)
     if not np.all(np.isfinite(noise)):
@@ -160,16 +156,9 @@ def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR,
     # whitened: noise = L L^T, white = L^-1 J, so J^T noise^-1 J = white^T white is positive semi-definite as computed
     # (J^T solve(noise, J) is not, to rounding, where the noise spans many decades: elastic curve points that the seeds
     # hardly move sit ~1e-12 beside a UCS's 1e-3)
-    chol = np.linalg.cholesky(0.5 * (noise + noise.T)) if len(J) else None
-    white = solve_triangular(chol, J, lower=True) if len(J) else J
+    white = solve_triangular(np.linalg.cholesky(0.5 * (noise + noise.T)), J, lower=True) if len(J) else J
     fisher = white.T @ white if len(J) else np.zeros((P, P))
-    chi2, dof, scale = None, None, 1.0
-    if r is not None and len(J) and np.all(np.isfinite(r)):
-        wr = solve_triangular(chol, r, lower=True)
-        chi2, dof = float(wr @ wr), len(r) - P
-        if dof > 0 and chi2 > dof:
-            scale = chi2 / dof  # the noise x scale: the data's information / scale, the prior's unchanged
-    cov = np.linalg.inv(fisher / scale + np.eye(P) / prior**2)
+    cov = np.linalg.inv(fisher + np.eye(P) / prior**2)
     cov = 0.5 * (cov + cov.T)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     lam, vec = np.linalg.eigh(cov)
@@ -185,8 +174,7 @@ def laplace(S: np.ndarray, rows, names, noise: np.ndarray, prior: float = PRIOR,
             "identifiable": {n: bool(s <= IDENTIFIED * prior) for n, s in zip(names, sd)},
             "unidentified": unidentified,
             "singular_values": sv.tolist(),
-            "condition": float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf"),
-            "chi2": chi2, "dof": dof, "scale": scale}
+            "condition": float(sv[0] / sv[-1]) if len(sv) and sv[-1] > 0 else float("inf")}
 
 
 def _scheme(central, scheme) -> str:

@@ -68,20 +68,6 @@ def test_the_laplace_covariance_stays_positive_where_the_noise_spans_many_decade
     assert np.all(np.linalg.eigvalsh(np.asarray(lap["covariance"])) >= -1e-300)
 
 
-def test_a_misfit_the_noise_does_not_explain_scales_the_covariance():
-    """Four targets seeing one parameter (J = 1), noise sd 0.01: residuals 0.03 each give chi^2 = 36 over 3 degrees
-    of freedom, so the data's information is divided by 12: sd = (4 / (12 x 0.01^2) + 1 / prior^2)^-1/2.  Residuals
-    within the noise (chi^2 <= dof) leave it as it is."""
-    S, noise = np.ones((4, 1)), np.eye(4) * 0.01**2
-    lap = sens.laplace(S, range(4), ["angle_threshold"], noise, residuals=np.full(4, 0.03))
-    assert (lap["chi2"], lap["dof"]) == (pytest.approx(36.0), 3) and lap["scale"] == pytest.approx(12.0)
-    expect = 1.0 / math.sqrt(4.0 / (12.0 * 0.01**2) + 1.0 / sens.PRIOR**2)
-    assert lap["sigma_log"]["angle_threshold"] == pytest.approx(expect, rel=1e-9)
-    quiet = sens.laplace(S, range(4), ["angle_threshold"], noise, residuals=np.array([0.01, -0.01, 0.005, 0.0]))
-    plain = sens.laplace(S, range(4), ["angle_threshold"], noise)
-    assert quiet["scale"] == 1.0 and quiet["sigma_log"] == plain["sigma_log"] and plain["chi2"] is None
-
-
 def test_the_beam_modulus_column_is_similarity():
     base = {"young_gpa": 50.0, "poisson": 0.2, "ucs_mpa": 150.0, "peak_strain": 0.004, "crack_initiation_mpa": 60.0}
     up = dict(base, ucs_mpa=150.0 * math.exp(0.1 * 0.9), peak_strain=0.004 * math.exp(0.1 * 0.8))
