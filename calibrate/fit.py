@@ -2120,7 +2120,7 @@ class Fitter:
             return base + ("E" if "E_b" in source else "")
 
         ax[1].set_xticks(xs, [tick(ch["source"]) for ch in checks], fontsize=7)
-        ax[1].set_xlabel("hard check (s: scaling run, t: tension run, it: gradient iteration; E: at E_b x E_t/E by similarity)")
+        ax[1].set_xlabel("hard check (s: scaling, t: tension, it: gradient iteration; E: E_b x E_t/E by similarity)")
         ax[1].set_ylabel("(achieved / target - 1) / tolerance")
         ax[1].set_yscale("symlog", linthresh=1.0)
         ax[1].set_yticks([-100, -10, -1, 0, 1, 10, 100], ["-100", "-10", "-1", "0", "1", "10", "100"])
