@@ -848,6 +848,14 @@ class Fitter:
         state = self._add_check(state, values, predicted, f"{source}, E_b by similarity", verified=False)
         return state, fix, state.checks[-1]
 
+    def seed_spread(self, summary: dict, key: str) -> float | None:
+        """The seeds' sd (ddof 1) about the mean figure that ``achieved`` compares with target ``key``: for the crack
+        initiation ratio that of each seed's ratio (0 with one seed); None where the summary has no seed figures."""
+        if key == "crack_initiation_ratio":
+            per = seed_crack_initiation_ratios(summary)
+            return None if per is None else (float(np.std(per, ddof=1)) if len(per) > 1 else 0.0)
+        return summary.get("seed_spread", {}).get(self.young_key if key == "young_gpa" else key)
+
     def achieved(self, summary: dict, key: str) -> float:
         """The figure of a hard run's summary that is compared with target ``key`` (``METRICS``):
         for young_gpa the tangent or the secant modulus, as ``targets.young_kind`` says; for
@@ -1840,15 +1848,14 @@ class Fitter:
         """(points, parameters): d log(mean stress at each lab grid strain) / d log(parameter) at a check, central
         differences of the checks at e^+-STEP (``perturbed``, ``lower``: their summaries), E_b's column 1
         (similarity)."""
-        log_points = _curve_logs
         cols = []
         for n in names:
             if n == "youngs_modulus":
                 cols.append(np.ones(len(CURVE_FRACTIONS)))
             elif n in lower:
-                cols.append((log_points(perturbed[n]) - log_points(lower[n])) / (2.0 * sens.STEP))
+                cols.append((_curve_logs(perturbed[n]) - _curve_logs(lower[n])) / (2.0 * sens.STEP))
             else:
-                cols.append((log_points(perturbed[n]) - log_points(summary)) / sens.STEP)
+                cols.append((_curve_logs(perturbed[n]) - _curve_logs(summary)) / sens.STEP)
         return np.stack(cols, axis=1)
 
     def curve_noise(self, summary: dict) -> np.ndarray:
@@ -1881,10 +1888,7 @@ class Fitter:
                      "tolerance": None if target is None else _tolerance(t, key)}
             if key == "young_gpa":
                 entry["kind"] = t.young_kind  # the modulus fitted and reported: tangent or secant
-            spread = s.get("seed_spread", {}).get(self.young_key if key == "young_gpa" else key)
-            if key == "crack_initiation_ratio":  # the spread of each seed's ratio (ddof 1, as the others')
-                per = seed_crack_initiation_ratios(s)
-                spread = None if per is None else (float(np.std(per, ddof=1)) if len(per) > 1 else 0.0)
+            spread = self.seed_spread(s, key)
             if spread is not None:  # achieved is the mean over the seeds; how far the seeds scatter about it
                 entry["seed_spread"] = spread
                 entry["standard_error"] = spread / math.sqrt(len(s["seeds"]))

@@ -24,7 +24,7 @@ from bpmjax.scenes.ucs import QuasiStaticError, metric_strain
 
 from .ensemble import SeedEnsemble
 from .fit import Fitter, FitOptions
-from .targets import TENSILE, LabCurve, SummaryTargets, crack_initiation_ratio_of, seed_crack_initiation_ratios
+from .targets import TENSILE, LabCurve, SummaryTargets, crack_initiation_ratio_of
 
 #: the recovery's targets: E (set by similarity), UCS and peak strain (together they fix both thresholds where both
 #: terms of the breakage measure act) and the lateral strain at the peak (the one that sees the Weibull modulus,
@@ -166,11 +166,7 @@ def target_noise(fitter: Fitter, summary: dict, keys) -> dict:
     n = len(summary["seeds"])
     out = {}
     for k in keys:
-        if k == "crack_initiation_ratio":
-            per = seed_crack_initiation_ratios(summary)
-            sd = None if per is None or len(per) < 2 else float(np.std(per, ddof=1))
-        else:
-            sd = summary.get("seed_spread", {}).get(fitter.young_key if k == "young_gpa" else k)
+        sd = fitter.seed_spread(summary, k)
         if sd is not None and math.isfinite(sd) and n > 1:
             out[k] = float(sd) / math.sqrt(n)
     return out

@@ -649,12 +649,11 @@ class Rock:
         """One line of ``bpmjax-calibrate rocks``: name, UCS, E, Poisson's ratio, BTS where known, sources."""
         nu = "n/a" if self.poisson is None else f"{self.poisson:g}"
         text = f"{self.name:<24} UCS {self.ucs_mpa:g} MPa, E {self.young_gpa:g} GPa, Poisson {nu}"
-        if self.direct_tension_mpa is not None:
-            text += f", direct tension {self.direct_tension_mpa:g} MPa"
-        if self.bts_mpa is None:
-            return f"{text}  ({self.source})" if self.direct_tension_mpa is None else \
-                f"{text}  ({self.source}; tension: {self.bts_source or self.source})"
-        return f"{text}, BTS {self.bts_mpa:g} MPa  ({self.source}; tension: {self.bts_source or self.source})"
+        tensile = [f"{name} {v:g} MPa" for name, v in (("BTS", self.bts_mpa), ("direct tension", self.direct_tension_mpa))
+                   if v is not None]
+        if not tensile:
+            return f"{text}  ({self.source})"
+        return f"{text}, {', '.join(tensile)}  ({self.source}; tension: {self.bts_source or self.source})"
 
 
 _ROCK_KEYS = ("title", "specimens", "specimen", "strain_rate", "source", "young_kind", "notes", "targets",
