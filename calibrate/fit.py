@@ -131,14 +131,6 @@ REACH_SCATTER = 1.15
 # is near the target's strength and no longer than a check: with the bending term off UCS = 3.2 E eps_th, measured
 # there (59.6 MPa at eps_th 2.7e-4, E 69 GPa).  The probe's UCS / T does not depend on it (threshold scaling).
 PURE_STRAIN_UCS_PER_E = 3.2
-# Where the tensile target is out of reach, the fit returns the point nearest it that meets the other targets: the
-# level end of UCS / T (the probe's thresholds' ratio), its strain threshold set for the UCS target by secant steps
-# (REACH_END_RUNS checks at most; UCS ~ eps_th there, the bending term off).  A check counts as at the reach end when
-# its T is at most (1 + REACH_END_TOLERANCE) x the least T the probe gives at the UCS target: the scatter of the level
-# end (REACH_SCATTER).  Before (session 19) the point meeting the other targets was kept whatever its T: the main job
-# returned T = 358 MPa against the model's least 60 MPa (and Lac du Bonnet's 6.9), its thresholds' ratio the config's.
-REACH_END_RUNS = 2
-REACH_END_TOLERANCE = REACH_SCATTER - 1.0
 #: where a lab curve is compared with the simulated mean curve: these fractions of the lab's peak strain, on its rising
 #: branch.  The post-peak is left out: on the gauge (the default strain measure) the simulated strain unloads after the
 #: peak when the fracture localises outside the central half, so there stress is not a function of strain; the
@@ -787,14 +779,6 @@ class Fitter:
                 unmeasured = True
                 continue
             worst = max(worst, err if math.isfinite(err) else math.inf)
-        end = self._reach_end_of(reachable)
-        if end is not None:  # a tensile target out of reach: met at its reach end (one-sided: nearer is better)
-            got = achieved.get(end[0])
-            if got is None:
-                unmeasured = True
-            else:
-                err = max(0.0, math.log(got / end[1]) if got > 0 else math.inf) / math.log1p(REACH_END_TOLERANCE)
-                worst = max(worst, err if math.isfinite(err) else math.inf)
         if inputs["peak_reached"] is False:  # its UCS and peak strain are lower bounds: not met, ranked after
             unmeasured = True
         if self.curve_judged:
@@ -812,8 +796,7 @@ class Fitter:
 
     def _measured(self, inputs: dict, reachable) -> bool:
         """Whether a check ran every judged test (its tensile one included, where a tensile target is judged)."""
-        tensile = self.tension_key in self._judged(reachable) or self._reach_end_of(reachable) is not None
-        return not (tensile and inputs["achieved"].get(self.tension_key) is None)
+        return not (self.tension_key in self._judged(reachable) and inputs["achieved"].get(self.tension_key) is None)
 
     def rescored(self, state: FitState) -> FitState:
         """``state`` with every check scored again on the targets judged now (``state.reachable``), ``converged``
@@ -1119,9 +1102,8 @@ class Fitter:
                      + f"; its two ends' loads within {t['quasi_static_error'] * 100:.1f} %")
             if n == 0 and joint:
                 state, out_of_reach = self._tension_reach(state, values, got, goals, self.achieved(s, "young_gpa"))
-                if out_of_reach:  # the nearest point: the reach end, at the UCS target
-                    state, end = self._reach_end(state, goals[1])
-                    tried = [(0.0, end)]
+                if out_of_reach:
+                    tried = []
                     break
             if all(self._within(k, g, goal) for k, g, goal in zip(keys, got, goals)) or n + 1 == self.options.tension_runs:
                 break
@@ -1217,48 +1199,10 @@ class Fitter:
         lowest = goals[1] / q
         self.log(f"the {key} target ({goals[0]:g} MPa) is unreachable: at the UCS target ({goals[1]:g} MPa) this model's "
                  f"{TENSILE_SYMBOLS[key]} is about {lowest:.1f} MPa or more ({ratio} about {q:.3g} at most, the targets' {q_target:.3g}): a "
-                 f"bonded-particle model's tensile strength is too high against its UCS; the fit goes to the nearest "
-                 f"point, the reach end, and fits the other targets there")
+                 f"bonded-particle model's tensile strength is too high against its UCS; the scaling stage's point is "
+                 f"kept and the other targets fitted")
         state = state._replace(reachable={**state.reachable, key: [float(lowest), None]})
         return self.rescored(state), True
-
-    def _reach_end(self, state: FitState, ucs_t: float):
-        """After a tensile target is found out of reach (``_tension_reach``): from the probe's point (the angle threshold
-        at its bound, UCS / T at its level end), secant steps in the log strain threshold on log UCS / target (the first
-        slope 1: UCS ~ eps_th with the bending term off), REACH_END_RUNS checks at most, until UCS is within tolerance.
-        (next state, the values of the best check among the probe and these, by the rescored score, which counts the
-        distance of T from the reach end, ``_score``)."""
-        probe = [c for c in state.checks if c["source"].startswith("tension reach probe")][-1]
-        values, ucs = dict(probe["values"]), probe["achieved"]["ucs_mpa"]
-        candidates, x_prev, r_prev = [probe], None, None
-        for n in range(REACH_END_RUNS):
-            if not (math.isfinite(ucs) and ucs > 0) or self._within("ucs_mpa", ucs, ucs_t):
-                break
-            x, r = math.log(values["strain_threshold"]), math.log(ucs / ucs_t)
-            slope = 1.0 if x_prev is None or x == x_prev else (r - r_prev) / (x - x_prev)
-            slope = slope if 0.2 <= slope <= 5.0 else 1.0  # a secant the seeds' noise bent: the pure-strain slope
-            x_prev, r_prev = x, r
-            values = dict(values, strain_threshold=float(np.clip(math.exp(x - r / slope), *BOUNDS["strain_threshold"])))
-            source = f"tension reach end {n + 1}: the strain threshold for the UCS target"
-            res = self.hard_run(values, state.speed_factor)
-            k = 1 + self._count_tension(values)
-            state = state._replace(simulations=state.simulations + k, forward_equivalents=state.forward_equivalents + k)
-            self._results[source] = res
-            state = self._add_check(state, values, res.summary, source)
-            candidates.append(state.checks[-1])
-            ucs = res.summary["ucs_mpa"]
-            key = self.tension_key
-            self.log(f"{source}: UCS = {ucs:.1f} MPa (target {ucs_t:g}), {TENSILE_SYMBOLS[key]} = "
-                     f"{res.summary.get(key, math.nan):.2f} MPa at strain_threshold {values['strain_threshold']:.4g}")
-        return state, dict(min(candidates, key=lambda c: (not c.get("measured", True), c["score"]))["values"])
-
-    def _reach_end_of(self, reachable) -> tuple | None:
-        """(key, least T at the UCS target) of a tensile target found out of reach with its lower end probed, else
-        None."""
-        for key, r in self.unreachable(reachable).items():
-            if key in TENSILE and r[0] is not None:
-                return key, float(r[0])
-        return None
 
     @staticmethod
     def _tension_jacobian(d: np.ndarray, dr: np.ndarray, joint: bool) -> np.ndarray:
@@ -1837,40 +1781,27 @@ class Fitter:
         # central differences (the checks at e^+h and e^-h, the same seeds): the seed-mean response bends with the
         # thresholds, so a forward difference is biased (measured, 8 seeds: d log UCS / d log theta_th bias -0.138,
         # rms error 0.30, against -0.002 and 0.17 central; calibrate.sensitivity); one more check per threshold
-        # A parameter within a step of a bound (the angle threshold at the tensile reach end) is differenced inward: between its
-        # value (the final run, no new run) and x e^-+2h, the central difference 10 % inside the bound, not half a
-        # one-sided one; its linear model's miss is not counted (no run at the midpoint)
-        perturbed, lower, curves, inward = {}, {}, {}, {}
+        perturbed, lower, curves = {}, {}, {}
         for n in names:
             if n == "youngs_modulus":
                 continue
-            v0 = best["values"][n]
-            for sign in (1.0, -1.0):
-                if float(np.clip(v0 * math.exp(sign * sens.STEP), *BOUNDS[n])) != v0 * math.exp(sign * sens.STEP):
-                    inward[n] = sign  # the bound on this side
             for sign, into in ((1.0, perturbed), (-1.0, lower)):
-                if inward.get(n) == sign:
-                    into[n], curves[(n, sign)] = final.summary, final.curve
-                    continue
                 v = dict(best["values"])
-                v[n] = float(np.clip(v0 * math.exp(sign * (2.0 if n in inward else 1.0) * sens.STEP), *BOUNDS[n]))
+                v[n] = float(np.clip(v[n] * math.exp(sign * sens.STEP), *BOUNDS[n]))
                 res = self.hard_run(v, best["speed_factor"])
                 n_new = 1 + self._count_tension(v)
                 state = state._replace(simulations=state.simulations + n_new,
                                        forward_equivalents=state.forward_equivalents + n_new)
                 into[n] = res.summary
                 curves[(n, sign)] = res.curve
-                self.log(f"sensitivity: {n} x{v[n] / v0:.3f}: E = "
+                self.log(f"sensitivity: {n} x{math.exp(sign * sens.STEP):.3f}: E = "
                          f"{self.achieved(res.summary, 'young_gpa'):.2f} GPa, UCS = {res.summary['ucs_mpa']:.1f} MPa")
         S = sens.sensitivity(final.summary, perturbed, names, self.young_key, lower=lower)
         keys = [k for k in self._judged(state.reachable) if k in sens.ROW]
         rows = [sens.ROW[k] for k in keys]
         # each row's noise: the seeds' (and the targets' own), plus what its linear model misses over the step
         # (sens.linearization_variance: a figure the seeds do not move and a threshold moves one way only)
-        for n, side in inward.items():
-            self.log(f"{n} ({best['values'][n]:.4g}) is within a step of its {'upper' if side > 0 else 'lower'} bound: differenced "
-                     f"inward, between it and x{math.exp(-2.0 * side * sens.STEP):.3f}")
-        logs = {n: sens.feature_logs(perturbed[n], self.young_key) for n in perturbed if n not in inward}
+        logs = {n: sens.feature_logs(perturbed[n], self.young_key) for n in perturbed}
         missed = sens.linearization_variance(sens.feature_logs(final.summary, self.young_key), logs,
                                              {n: sens.feature_logs(lower[n], self.young_key) for n in lower})[rows]
         noise, rows_all, curve_rows = self.noise(final.summary, keys) + np.diag(missed), S, None
@@ -1879,7 +1810,7 @@ class Fitter:
             rows_all = np.vstack([S, curve_rows])
             rows = rows + list(range(len(S), len(rows_all)))
             curve_missed = sens.linearization_variance(_curve_logs(final.summary),
-                                                       {n: _curve_logs(perturbed[n]) for n in perturbed if n not in inward},
+                                                       {n: _curve_logs(perturbed[n]) for n in perturbed},
                                                        {n: _curve_logs(lower[n]) for n in lower})
             missed = np.concatenate([missed, curve_missed])
             noise = block_diag(noise, self.curve_noise(final.summary) + np.diag(curve_missed))
@@ -1901,7 +1832,6 @@ class Fitter:
                   "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
                   "targets": judged, "seeds": list(final.summary.get("seeds", [])), **lap,
                   "linearization_sd_log": [float(math.sqrt(v)) for v in missed],
-                  "at_bound": {n: ("upper" if side > 0 else "lower") for n, side in inward.items()},
                   **({} if curve_rows is None else {"curve_rows": {
                       "strain_fractions_of_lab_peak": list(CURVE_FRACTIONS), "matrix": curve_rows.tolist(),
                       "what": "d log(mean stress at the strain) / d log(parameter), rows below the features' in the "
@@ -1967,7 +1897,8 @@ class Fitter:
                     if noisy is not None:
                         entry["seed_noise"] = noisy
             if key in unreachable and key in TENSILE:
-                entry.update(self._tension_reach_entry(key, unreachable[key], best_check(state.checks)["values"], s))
+                entry.update(self._tension_reach_entry(key, unreachable[key], best_check(state.checks)["values"], s,
+                                                       state.checks))
             elif key in unreachable:
                 entry["reachable_range"] = unreachable[key]
                 entry["status"] = (f"unreachable: this specimen's beam network gives {unreachable[key][0]:.3f} to "
@@ -2106,26 +2037,47 @@ class Fitter:
             pass
         return summary, params, final
 
-    def _tension_reach_entry(self, key: str, reach: list, values: dict, summary: dict) -> dict:
+    def _tension_reach_entry(self, key: str, reach: list, values: dict, summary: dict, checks=()) -> dict:
         """The report's fields of a tensile target found out of reach (``_tension_reach``; ``reach`` its
         [lowest, None] at the UCS target): the figure achieved at the returned point ``values`` (its tensile check as
-        recorded, where it ran there; else the final ``summary``'s, null without one), the reach and why."""
+        recorded, where it ran there; else the final ``summary``'s, null without one), the reach and why, and the
+        probe's point among ``checks`` (``nearest_reachable``: the thresholds that bring T nearest the target, and
+        their UCS check's figures).
+
+        The probe's point is reported, not returned.  Tried in session 20 on the main job: sent there (the strain
+        threshold by secant steps for the UCS target, each check quasi-static), every UCS check's platen stresses
+        differed by 5.7-8.3 %, and slower platens (x0.13-x0.44 of the speed) did not lower it (a static offset, the
+        brittle failure with the bending term off), so no check there passed the UCS scene's quasi-static test and the
+        fit ran past 7 minutes without an answer."""
         sym = TENSILE_SYMBOLS[key]
         target, ucs_t = getattr(self.targets, key), self.scale_targets()[1]
         lowest = reach[0]
         rec = self._runs.get(_run_key("tension", values))
         achieved = rec["summary"][key] if rec is not None else summary.get(key)
+        probe = [c for c in checks if c["source"].startswith("tension reach probe")]
+        nearest = None
+        if probe:
+            c = probe[-1]
+            nearest = {"strain_threshold": c["values"]["strain_threshold"], "angle_threshold": c["values"]["angle_threshold"],
+                       key: c["achieved"].get(key), "ucs_mpa": c["achieved"]["ucs_mpa"],
+                       "quasi_static": c["quasi_static"], "quasi_static_error": c["quasi_static_error"],
+                       "what": f"the reach probe's thresholds (E_b and the diameter ratio as returned): the {sym} nearest the "
+                               f"target this model gives at about the UCS target; not returned, as its UCS check is "
+                               + ("" if c["quasi_static"] else "not ") + "quasi-static (platen stresses within "
+                               f"{c['quasi_static_error'] * 100:.1f} %) and the point returned meets the other targets"}
         return {"achieved": achieved, "relative_error": None if achieved is None else achieved / target - 1.0,
+                **({"nearest_reachable": nearest} if nearest is not None else {}),
                 "reachable_range": [lowest, None], "reachable_ucs_over_tension_max": ucs_t / lowest,
                 "target_ucs_over_tension": ucs_t / target,
                 "status": (f"unreachable: at the UCS target ({ucs_t:g} MPa) this specimen's beam network gives a {sym} of "
                            f"about {lowest:.1f} MPa or more (its UCS / {sym} is {ucs_t / lowest:.2f} with the bending term "
                            f"off, about the most it gives, against the targets' {ucs_t / target:.1f}): a bonded-particle model's "
-                           f"tensile strength is too high against its UCS (docs/tension.md); the point returned is the nearest "
-                           f"to it that meets the other targets: a {sym} within {REACH_END_TOLERANCE * 100:.0f} % of that "
-                           f"least value (the reach end)"),
-                "reach_end_tolerance": REACH_END_TOLERANCE,
-                "at_reach_end": None if achieved is None else bool(achieved <= lowest * (1.0 + REACH_END_TOLERANCE))}
+                           f"tensile strength is too high against its UCS (docs/tension.md); the point meeting the "
+                           f"other targets is kept" + ("" if achieved is None else f" ({sym} {achieved:.1f} MPa there)")
+                           + ("" if nearest is None or nearest.get(key) is None else
+                              f"; the nearest this model gets: {sym} {nearest[key]:.1f} MPa at UCS {nearest['ucs_mpa']:.1f} "
+                              f"MPa with strain_threshold {nearest['strain_threshold']:.4g} and angle_threshold "
+                              f"{nearest['angle_threshold']:.4g} (nearest_reachable)"))}
 
     def _plot(self, out_dir, final, history, checks, status):
         fig, ax = subplots(1, 2, figsize=(12, 4.6))

@@ -1286,20 +1286,16 @@ def test_a_tensile_target_beyond_the_models_ucs_over_t_is_reported_out_of_reach(
     """A rock's UCS / T (29 for Lac du Bonnet's 200 and 6.9 MPa) against a model whose UCS / T is at most 3.5: the
     first tension run's ratio is below the targets' by more than REACH_PROBE_RATIO, one probe with the angle threshold
     at its bound measures the most the model gives, and the target is reported unreachable with T's least value at the
-    UCS target, from that probe's figures.  The fit then goes to the nearest point that meets E and UCS: the probe's
-    thresholds' ratio (the level end of UCS / T), its strain threshold moved by secant steps for the UCS target (two
-    checks here: the probe's UCS is 24 MPa, the closed form's strain term not the real model's 3.2 E eps_th).  It
-    returns that point, whose T is within REACH_END_TOLERANCE of the least and below the scaling stage's point's, and
-    has converged on the targets within reach (exit 0)."""
-    from calibrate.fit import BOUNDS, PURE_STRAIN_UCS_PER_E, REACH_END_TOLERANCE
+    UCS target, from that probe's figures.  The tension stage ends there: the scaling stage's point, meeting E and UCS,
+    is returned and the fit has converged on the targets within reach (exit 0)."""
+    from calibrate.fit import BOUNDS, PURE_STRAIN_UCS_PER_E
 
     f, summary, params = _bounded_ratio_fit(specimen, tmp_path, tension_mpa=100.0 / 29.0, a=210.0, b=3.0)
     assert summary["converged"] and "direct_tension_mpa unreachable" in summary["status"], summary["status"]
     for key in ("young_gpa", "ucs_mpa"):
         assert summary["metrics"][key]["status"] == "within tolerance"
     probe = [c for c in f.state.checks if c["source"].startswith("tension reach probe")]
-    ends = [c for c in f.state.checks if c["source"].startswith("tension reach end")]
-    assert len(probe) == 1 and len(ends) == 2 and f._tension.calls == 4  # tension run 1, the probe, two reach-end checks
+    assert len(probe) == 1 and f._tension.calls == 2  # the first tension run and the probe, nothing after
     v = probe[0]["values"]
     assert v["angle_threshold"] == BOUNDS["angle_threshold"][1]
     young = [c for c in f.state.checks if c["source"].startswith("tension run 1")][0]["achieved"]["young_gpa"]
@@ -1316,11 +1312,12 @@ def test_a_tensile_target_beyond_the_models_ucs_over_t_is_reported_out_of_reach(
     expect = f._tension.strength(dict(f.state.values, strain_threshold=best[0], angle_threshold=best[1],
                                       youngs_modulus=params["youngs_modulus"]["value"]))
     assert m["achieved"] == pytest.approx(expect, rel=1e-9)
-    # the returned point is the reach end: the angle threshold at its bound, T within the tolerance of the least
-    assert best[1] == BOUNDS["angle_threshold"][1] and best[0] == ends[-1]["values"]["strain_threshold"]
-    assert m["achieved"] <= m["reachable_range"][0] * (1.0 + REACH_END_TOLERANCE) and m["at_reach_end"]
-    first = [c for c in f.state.checks if c["source"].startswith("tension run 1")][0]["achieved"]["direct_tension_mpa"]
-    assert m["achieved"] < first  # nearer the target than the scaling stage's point (30.4 against 43.6 MPa here)
+    # the probe's point is reported as the nearest the model gets (not returned): its thresholds and figures
+    near = m["nearest_reachable"]
+    assert (near["strain_threshold"], near["angle_threshold"]) == (v["strain_threshold"], v["angle_threshold"])
+    assert near["direct_tension_mpa"] == pytest.approx(f._tension.strength(v), rel=1e-12)
+    assert near["ucs_mpa"] == pytest.approx(210.0 * v["youngs_modulus"] / f._tension.e0 / (1.0 / x + 3.0 / y), rel=1e-12)
+    assert near["direct_tension_mpa"] < m["achieved"] and "nearest_reachable" in m["status"]
 
 
 def test_a_tensile_target_within_the_probes_reach_is_fitted_on(specimen, tmp_path):
