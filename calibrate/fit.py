@@ -1804,7 +1804,10 @@ class Fitter:
         logs = {n: sens.feature_logs(perturbed[n], self.young_key) for n in perturbed}
         missed = sens.linearization_variance(sens.feature_logs(final.summary, self.young_key), logs,
                                              {n: sens.feature_logs(lower[n], self.young_key) for n in lower})[rows]
-        noise, rows_all, curve_rows = self.noise(final.summary, keys) + np.diag(missed), S, None
+        # and the tolerance slack (tolerance_slack_variance): the fit stops at a point within every tolerance, not at
+        # the noise-weighted optimum, so the returned point is uncertain by what the tolerances let pass
+        slack = self.tolerance_slack_variance(keys)
+        noise, rows_all, curve_rows = self.noise(final.summary, keys) + np.diag(missed + slack), S, None
         if self.curve_judged:  # the lab curve's points: their rows below the features', their seed covariance apart
             curve_rows = self.curve_sensitivity(final.summary, perturbed, lower, names)
             rows_all = np.vstack([S, curve_rows])
@@ -1812,8 +1815,9 @@ class Fitter:
             curve_missed = sens.linearization_variance(_curve_logs(final.summary),
                                                        {n: _curve_logs(perturbed[n]) for n in perturbed},
                                                        {n: _curve_logs(lower[n]) for n in lower})
-            missed = np.concatenate([missed, curve_missed])
-            noise = block_diag(noise, self.curve_noise(final.summary) + np.diag(curve_missed))
+            curve_slack = self.curve_slack_variance()
+            missed, slack = np.concatenate([missed, curve_missed]), np.concatenate([slack, curve_slack])
+            noise = block_diag(noise, self.curve_noise(final.summary) + np.diag(curve_missed + curve_slack))
         try:
             lap = sens.laplace(rows_all, rows, names, noise)
         except (ValueError, np.linalg.LinAlgError) as e:  # the fit's answer is not lost to its uncertainty stage
@@ -1832,6 +1836,7 @@ class Fitter:
                   "predicted_sd_at_peak_mpa": None if peak is None else float(self._band["sd"][peak]),
                   "targets": judged, "seeds": list(final.summary.get("seeds", [])), **lap,
                   "linearization_sd_log": [float(math.sqrt(v)) for v in missed],
+                  "tolerance_slack_sd_log": [float(math.sqrt(v)) for v in slack],
                   **({} if curve_rows is None else {"curve_rows": {
                       "strain_fractions_of_lab_peak": list(CURVE_FRACTIONS), "matrix": curve_rows.tolist(),
                       "what": "d log(mean stress at the strain) / d log(parameter), rows below the features' in the "
@@ -1843,6 +1848,25 @@ class Fitter:
                            "peak strain, crack initiation stress / UCS, BTS, |lateral strain at the peak|, post-peak "
                            "modulus"}
         return state, report
+
+    def tolerance_slack_variance(self, keys) -> np.ndarray:
+        """(len(keys),) the variance in log of each judged target's misfit that its tolerance lets pass: the fit
+        returns the first checked point within every tolerance, not the noise-weighted optimum, so the misfit left
+        there is anywhere in +- log(1 + tolerance); uniform, its variance is that squared / 3.  Added to each row's
+        noise in the Laplace covariance (since session 20).  Why: on the default specimen's 16-seed recovery the
+        elastic curve points, which the seeds do not move (the seeds draw the strengths, not the packing), pinned E_b to
+        +- 1e-16 % with the fit 0.26 % off the truth, and the thresholds and m were 3.4 and 3.3 sd from the truth."""
+        return np.array([math.log1p(_tolerance(self.targets, k)) ** 2 / 3.0 for k in keys])
+
+    def curve_slack_variance(self) -> np.ndarray:
+        """(points,) the lab curve's slack in log at each grid point: the curve is met at an RMS misfit (over the lab's
+        peak stress) within its tolerance, a ball of radius tolerance x peak x sqrt(n) in the n points' misfits; uniform
+        in it, each point's variance is that radius squared / (n + 2), in log divided by the lab's stress there."""
+        _, lab, peak = self._lab
+        n = len(lab)
+        lab = np.asarray(lab, np.float64)
+        return np.where(lab > 0, (self.options.curve_tolerance * peak * math.sqrt(n) / np.where(lab > 0, lab, 1.0)) ** 2
+                        / (n + 2), 1e6)  # a point not positive: no information
 
     def curve_sensitivity(self, summary: dict, perturbed: dict, lower: dict, names) -> np.ndarray:
         """(points, parameters): d log(mean stress at each lab grid strain) / d log(parameter) at a check, central

@@ -681,7 +681,8 @@ def test_the_uncertainty_stage_reports_what_the_targets_determine(specimen, tmp_
     """Against the closed-form stand-in (UCS ~ E_b k^0.9 with k the angle threshold's scale, nothing depends on the
     strain threshold, as measured on the real specimen): the sensitivity matrix is read back exactly, the strain
     threshold is reported not identifiable (never as fitted), and the others carry the Laplace standard deviation
-    (J^T W J + I)^-1 of the closed form, W = 1 / tolerance^2 (one seed, no published spread)."""
+    (J^T W J + I)^-1 of the closed form, W = 1 / (tolerance^2 + log(1 + tolerance)^2 / 3): one seed, no published
+    spread, so the tolerance stands for the noise, plus the slack the tolerance lets pass (uniform in it)."""
     from calibrate import sensitivity as sens
 
     f = _stand_in_fitter(specimen, SummaryTargets(young_gpa=50.0, ucs_mpa=150.0), runs=4, uncertainty=True)
@@ -694,7 +695,7 @@ def test_the_uncertainty_stage_reports_what_the_targets_determine(specimen, tmp_
     assert S[ucs, 2] == pytest.approx(0.9, rel=1e-9) and S[peak, 2] == pytest.approx(1.0, rel=1e-9)
     np.testing.assert_allclose(S[:5, 1], 0.0, atol=1e-12)
     J = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.9]])
-    cov = np.linalg.inv(J.T @ J / 0.03**2 + np.eye(3))
+    cov = np.linalg.inv(J.T @ J / (0.03**2 + math.log1p(0.03) ** 2 / 3) + np.eye(3))
     assert params["angle_threshold"]["sigma_relative"] == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
     assert params["youngs_modulus"]["sigma_relative"] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)
     assert params["strain_threshold"]["identifiable"] is False and params["strain_threshold"]["sigma"] is None
@@ -805,7 +806,7 @@ def test_a_crack_initiation_ratio_enters_the_laplace_covariance(specimen, tmp_pa
     assert m["d_log_d_log_parameter"] == pytest.approx({"youngs_modulus": 0.0, "strain_threshold": 0.0,
                                                         "angle_threshold": 0.5}, abs=1e-9)
     J = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.9], [0.0, 0.0, 0.5]])
-    W = np.diag([1 / 0.03**2, 1 / 0.03**2, 1 / 0.05**2])
+    W = np.diag([1 / (t**2 + math.log1p(t) ** 2 / 3) for t in (0.03, 0.03, 0.05)])  # noise and tolerance slack
     cov = np.linalg.inv(J.T @ W @ J + np.eye(3))
     assert params["angle_threshold"]["sigma_relative"] == pytest.approx(math.sqrt(cov[2, 2]), rel=1e-6)
     assert params["youngs_modulus"]["sigma_relative"] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)
@@ -961,6 +962,13 @@ def test_gauss_newton_fits_a_lab_curve_whose_shape_only_it_determines(specimen, 
     assert calls <= 30 + 6  # the fit, then the sensitivity's two checks per threshold
     assert params["weibull_modulus"]["identifiable"] and summary["sensitivity"]["targets"][-1] == "curve"
     assert np.asarray(summary["sensitivity"]["curve_rows"]["matrix"]).shape == (9, 4)
+    # the tolerance slack in each row's noise: log(1 + 0.005) / sqrt 3 for the three targets; for the curve's nine
+    # points, uniform in the ball RMS misfit <= 0.005 x the lab peak: radius 0.005 peak sqrt 9, / sqrt(9 + 2) per
+    # point, over the lab's stress there (in log)
+    slack = summary["sensitivity"]["tolerance_slack_sd_log"]
+    lab, peak = np.asarray(summary["curve"]["lab_stress_mpa"]), summary["curve"]["lab_peak_mpa"]
+    np.testing.assert_allclose(slack[:3], math.log1p(0.005) / math.sqrt(3.0), rtol=1e-12)
+    np.testing.assert_allclose(slack[3:], 0.005 * peak * 3.0 / math.sqrt(11.0) / lab, rtol=1e-12)
     # the curve's misfit is one-sided in the plot's and the checks' figures: the first check's is large
     assert summary["checks"][0]["achieved"]["curve_rms_fraction"] > summary["curve"]["tolerance"]
     summary, params, _, _ = got["summary"]
