@@ -1855,7 +1855,7 @@ class Fitter:
         there is anywhere in +- log(1 + tolerance); uniform, its variance is that squared / 3.  Added to each row's
         noise in the Laplace covariance (since session 20).  Why: on the default specimen's 16-seed recovery the
         elastic curve points, which the seeds do not move (the seeds draw the strengths, not the packing), pinned E_b to
-        +- 1e-16 % with the fit 0.26 % off the truth, and the thresholds and m were 3.4 and 3.3 sd from the truth."""
+        +- 1e-16 % with the fit 0.26 % off the truth, and eps_th and m were 3.4 and 3.3 sd from the truth."""
         return np.array([math.log1p(_tolerance(self.targets, k)) ** 2 / 3.0 for k in keys])
 
     def curve_slack_variance(self) -> np.ndarray:
