@@ -15,9 +15,13 @@ GRACE = 1.0
 # blocked in one XLA computation (a loop of ~2e9 multiply-adds: far longer than the test waits),
 # or in Python, where KeyboardInterrupt arrives at once and the command ends by itself
 SCRIPT = """
-import sys, time
+import signal, sys, time
 import jax, jax.numpy as jnp
 from bpmjax.host.watchdog import Watchdog
+
+# SIGINT as a terminal starts a command ("default"), or ignored as a backgrounded non-interactive shell or nohup
+# starts it ("ignored"): a child inherits the disposition, so the test sets it rather than take the runner's
+signal.signal(signal.SIGINT, signal.default_int_handler if sys.argv[2] == "default" else signal.SIG_IGN)
 
 x = jnp.ones(4)
 # compiled before "start": the signal must find the process inside the computation, not in XLA's compiler
@@ -37,8 +41,8 @@ print("finished", flush=True)
 """
 
 
-def _start(where):
-    p = subprocess.Popen([sys.executable, "-c", SCRIPT.format(grace=GRACE), where], stdout=subprocess.PIPE,
+def _start(where, sigint="default"):
+    p = subprocess.Popen([sys.executable, "-c", SCRIPT.format(grace=GRACE), where, sigint], stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "start"
     time.sleep(0.5)  # inside the computation
@@ -67,3 +71,17 @@ def test_a_main_thread_that_answers_is_left_alone():
     out, err = p.communicate(timeout=30)
     assert p.returncode == 0 and "main thread: KeyboardInterrupt" in out
     assert "interrupted inside a long computation" not in err
+
+
+def test_sigterm_ends_a_command_whose_sigint_is_ignored_within_the_grace():
+    """``nohup bpmjax-calibrate fit &`` then ``kill``: SIGINT is ignored there (SIG_IGN), which is not a graceful handler
+    of the command's own, so the watchdog ends the process after its grace (exit 130), not after the graceful minute
+    (before: the main thread saw SIGTERM only when the computation returned, 7.4 s here)."""
+    p = _start("xla", sigint="ignored")
+    t0 = time.perf_counter()
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=GRACE + 30)
+    latency = time.perf_counter() - t0
+    assert p.returncode == EXIT_INTERRUPTED and "interrupted inside a long computation" in err, (p.returncode, out, err)
+    assert "finished" not in out
+    assert latency < GRACE + 5.0, latency

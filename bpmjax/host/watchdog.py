@@ -67,7 +67,10 @@ class Watchdog:
         if data[0] not in (signal.SIGINT, signal.SIGTERM):
             return self._watch()  # another signal (a child's SIGCHLD, say): keep watching
         handler = signal.getsignal(signal.SIGINT)
-        graceful = handler not in (signal.default_int_handler, _raise_interrupt, signal.SIG_DFL)
+        # a graceful handler is a Python function of the command's own; SIGINT ignored (SIG_IGN: a command started in
+        # the background by a non-interactive shell, or under nohup) is not one: there SIGTERM used to wait the graceful
+        # minute while the main thread sat in XLA (found by the watchdog tests run from a backgrounded CI script)
+        graceful = callable(handler) and handler not in (signal.default_int_handler, _raise_interrupt)
         if self._done.wait(GRACEFUL_SECONDS if graceful else self.grace):
             return
         kept = self.kept() if callable(self.kept) else self.kept
