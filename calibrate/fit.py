@@ -191,6 +191,11 @@ def _weight(targets, key) -> float:
     return float(targets.weight.get(key, 1.0))
 
 
+def _fmt(v, spec: str) -> str:
+    """``v`` formatted, or "unknown" where it is None or not finite."""
+    return format(v, spec) if v is not None and math.isfinite(v) else "unknown"
+
+
 def _tolerance(targets, key) -> float:
     return float(targets.tolerance.get(key, 0.03))
 
@@ -2082,13 +2087,18 @@ class Fitter:
         nearest = None
         if probe:
             c = probe[-1]
+            got = c["achieved"]
+            # its other figures too: on the main job E fell to 33 GPa and Poisson's ratio rose to 0.42 there (beams
+            # breaking on the strain term alone before half the peak, where E and Poisson's ratio are taken)
             nearest = {"strain_threshold": c["values"]["strain_threshold"], "angle_threshold": c["values"]["angle_threshold"],
-                       key: c["achieved"].get(key), "ucs_mpa": c["achieved"]["ucs_mpa"],
+                       key: got.get(key), "ucs_mpa": got["ucs_mpa"], "young_gpa": got.get("young_gpa"),
+                       "poisson": got.get("poisson"),
                        "quasi_static": c["quasi_static"], "quasi_static_error": c["quasi_static_error"],
                        "what": f"the reach probe's thresholds (E_b and the diameter ratio as returned): the {sym} nearest the "
-                               f"target this model gives at about the UCS target; not returned, as its UCS check is "
-                               + ("" if c["quasi_static"] else "not ") + "quasi-static (platen stresses within "
-                               f"{c['quasi_static_error'] * 100:.1f} %) and the point returned meets the other targets"}
+                               f"target this model gives at about the UCS target, with its UCS check's figures (E of the "
+                               f"target's kind, GPa); not returned: the point returned meets the other targets, and this "
+                               f"one's UCS check is " + ("" if c["quasi_static"] else "not ") + "quasi-static (platen "
+                               f"stresses within {c['quasi_static_error'] * 100:.1f} %)"}
         return {"achieved": achieved, "relative_error": None if achieved is None else achieved / target - 1.0,
                 **({"nearest_reachable": nearest} if nearest is not None else {}),
                 "reachable_range": [lowest, None], "reachable_ucs_over_tension_max": ucs_t / lowest,
@@ -2101,7 +2111,8 @@ class Fitter:
                            + ("" if nearest is None or nearest.get(key) is None else
                               f"; the nearest this model gets: {sym} {nearest[key]:.1f} MPa at UCS {nearest['ucs_mpa']:.1f} "
                               f"MPa with strain_threshold {nearest['strain_threshold']:.4g} and angle_threshold "
-                              f"{nearest['angle_threshold']:.4g} (nearest_reachable)"))}
+                              f"{nearest['angle_threshold']:.4g}, where E is {_fmt(nearest['young_gpa'], '.1f')} GPa and "
+                              f"Poisson's ratio {_fmt(nearest['poisson'], '.3f')} (nearest_reachable)"))}
 
     def _plot(self, out_dir, final, history, checks, status):
         fig, ax = subplots(1, 2, figsize=(12, 4.6))

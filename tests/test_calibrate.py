@@ -1326,6 +1326,8 @@ def test_a_tensile_target_beyond_the_models_ucs_over_t_is_reported_out_of_reach(
     assert near["direct_tension_mpa"] == pytest.approx(f._tension.strength(v), rel=1e-12)
     assert near["ucs_mpa"] == pytest.approx(210.0 * v["youngs_modulus"] / f._tension.e0 / (1.0 / x + 3.0 / y), rel=1e-12)
     assert near["direct_tension_mpa"] < m["achieved"] and "nearest_reachable" in m["status"]
+    assert (near["young_gpa"], near["poisson"]) == (probe[0]["achieved"]["young_gpa"], probe[0]["achieved"]["poisson"])
+    assert f"E is {near['young_gpa']:.1f} GPa" in m["status"]
 
 
 def test_a_tensile_target_within_the_probes_reach_is_fitted_on(specimen, tmp_path):
