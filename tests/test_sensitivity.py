@@ -166,8 +166,8 @@ def test_the_seed_mean_derivative_agrees_with_a_16_seed_reference():
     common seeds, log step 0.1) against central differences of 16 other seeds, for the angle threshold, which sets the
     curve: over 300 random disjoint splits of 40 seeds, the median cosine over the curve up to two points past the
     peak is >= 0.85 (the issue asks 0.9 of one split; measured median 0.91, see above) and the median magnitude ratio
-    within [0.8, 1.25] (measured 1.03); the forward difference's median ratio is below 0.8 (measured 0.56): the check
-    tells the schemes apart.  The product's ``mean_curve_derivative`` on seeds 0-7 is the mean of those members'
+    within [0.8, 1.25] (measured 1.04); the forward difference's median ratio is below 0.8 (measured 0.53; 0.56 over
+    400 splits in session 8): the check tells the schemes apart.  The product's ``mean_curve_derivative`` on seeds 0-7 is the mean of those members'
     differences (the same runs, the ensemble's members each exactly its single run).  float64, 242 spheres, 136 runs.
     The strain threshold is left out: the curve barely moves with it, and on this specimen (session 8) the two
     estimates of that near-zero derivative disagreed (cosine 0.10)."""
