@@ -126,6 +126,7 @@ MIN_TENSION_SLOPE = 0.1
 # x1.6).  A targets' ratio is out of reach above the probe's by more than both tolerances, the probe's quasi-static
 # errors and REACH_SCATTER, the scatter of the level end (3.2-3.7 above: +-7 % about its mean, x2 for safety).
 REACH_PROBE_RATIO = math.e
+REACH_PROBE_SOURCE = "tension reach probe"  # the probe's check's source (its report entry and fit.png find it by it)
 REACH_SCATTER = 1.15
 # the probe's strain threshold: UCS / (PURE_STRAIN_UCS_PER_E x E) (the UCS target, E achieved), so that its UCS run
 # is near the target's strength and no longer than a check: with the bending term off UCS = 3.2 E eps_th, measured
@@ -1181,7 +1182,7 @@ class Fitter:
         probe = dict(values, angle_threshold=BOUNDS["angle_threshold"][1],
                      strain_threshold=float(np.clip(goals[1] / (PURE_STRAIN_UCS_PER_E * young_gpa * 1e3),
                                                     *BOUNDS["strain_threshold"])))
-        source = f"tension reach probe: UCS and {what} with the bending term off"
+        source = f"{REACH_PROBE_SOURCE}: UCS and {what} with the bending term off"
         self.log(f"{ratio} is {q_first:.3g} here against the targets' {q_target:.3g}: {source} (angle_threshold "
                  f"{probe['angle_threshold']:g} rad, its bound; strain_threshold {probe['strain_threshold']:.3g})")
         res = self.hard_run(probe, state.speed_factor)
@@ -1868,10 +1869,10 @@ class Fitter:
         peak stress) within its tolerance, a ball of radius tolerance x peak x sqrt(n) in the n points' misfits; uniform
         in it, each point's variance is that radius squared / (n + 2), in log divided by the lab's stress there."""
         _, lab, peak = self._lab
-        n = len(lab)
         lab = np.asarray(lab, np.float64)
-        return np.where(lab > 0, (self.options.curve_tolerance * peak * math.sqrt(n) / np.where(lab > 0, lab, 1.0)) ** 2
-                        / (n + 2), 1e6)  # a point not positive: no information
+        radius = self.options.curve_tolerance * peak * math.sqrt(len(lab))
+        # a point not positive: no information (a variance of about 1e5 in log)
+        return np.divide(radius, lab, out=np.full(len(lab), 1e3), where=lab > 0) ** 2 / (len(lab) + 2)
 
     def curve_sensitivity(self, summary: dict, perturbed: dict, lower: dict, names) -> np.ndarray:
         """(points, parameters): d log(mean stress at each lab grid strain) / d log(parameter) at a check, central
@@ -2083,7 +2084,7 @@ class Fitter:
         lowest = reach[0]
         rec = self._runs.get(_run_key("tension", values))
         achieved = rec["summary"][key] if rec is not None else summary.get(key)
-        probe = [c for c in checks if c["source"].startswith("tension reach probe")]
+        probe = [c for c in checks if c["source"].startswith(REACH_PROBE_SOURCE)]
         nearest = None
         if probe:
             c = probe[-1]
@@ -2180,7 +2181,7 @@ class Fitter:
         ax[1].axvline(k, color="k", lw=0.8, ls="--", label="returned (best)")
         def tick(source):
             base = (source.replace("scale run ", "s").replace("iteration ", "it").replace("tension run ", "t")
-                    .replace("tension reach probe", "reach").split(",")[0].split(":")[0])
+                    .replace(REACH_PROBE_SOURCE, "reach").split(",")[0].split(":")[0])
             return base + ("E" if "E_b" in source else "")
 
         ax[1].set_xticks(xs, [tick(ch["source"]) for ch in checks], fontsize=7)

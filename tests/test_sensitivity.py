@@ -143,7 +143,8 @@ def _split_statistics(hi, lo, base, n_est, n_ref, splits, seed=0):
         ref, ref_stress = (rh[:m] - rl[:m]) / (2 * h), 0.5 * (rh[:m] + rl[:m])
         for scheme, (up, down, width) in {"central": (hi, lo, 2 * h), "forward": (hi, base, h)}.items():
             eu, ed = mean(up, e), mean(down, e)
-            est = (eu[:min(len(eu), len(ed))] - ed[:min(len(eu), len(ed))]) / width
+            k = min(len(eu), len(ed))
+            est = (eu[:k] - ed[:k]) / width
             n = min(len(est), m, int(np.argmax(ref_stress)) + 3)
             out[scheme].append((_cosine(est[:n], ref[:n]), np.linalg.norm(est[:n]) / np.linalg.norm(ref[:n])))
     return {k: np.asarray(v) for k, v in out.items()}
